@@ -10,14 +10,15 @@ plain `Receiver`s that only receive the state dict (no vLLM), so this is transpo
     ratio           = push / copy          (issue 6 target: >= 0.5 on one node)
 
 Two state dicts: the toy policy's (`--preset`, as the learner exports it) and a synthetic one of
-`--synthetic-mb` MB (fp32 tensors of 2048 x 1024). Two wire formats:
-  - "torch": the tensors themselves, what the backend sends today. Ray pickles torch tensors
-    in-band, so the put copies twice and every actor deserialises (copies) its own replica.
-  - "numpy": the same bytes as numpy arrays (`t.numpy()`), which Ray stores out-of-band and hands
-    to actors as zero-copy read-only views of the node's shared object store; an engine would then
-    wrap them with `torch.from_numpy` and copy them once into its parameters (which it does anyway).
-  - "numpy+copy": as "numpy", and each receiver also copies every array into its own tensors, the
-    one copy an engine's weight load makes: the bound for a receiver that must own the bytes.
+`--synthetic-mb` MB (fp32 tensors of 2048 x 1024). Three wire formats:
+  - "torch": the tensors themselves. Ray pickles torch tensors in-band, so the put copies twice
+    and every actor deserialises (copies) its own replica. (What the backend sent before.)
+  - "wire": `services.wire.to_wire`, what the backend sends: the same bytes as numpy arrays, which
+    Ray stores out-of-band and hands to actors as zero-copy read-only views of the node's shared
+    object store; each receiver wraps them with `services.wire.from_wire` (torch views, no copy),
+    as `RolloutActor.load_weights` does before the engine copies them into its parameters.
+  - "wire+copy": as "wire", and each receiver also copies every tensor into memory of its own,
+    the one copy an engine's weight load makes: the bound for a receiver that must own the bytes.
 Each (size, format, N) point is the median of `--repeats` pushes; copies are timed in the same run.
 The Ray object store is capped at `--store-mb` (this machine is small).
 
@@ -37,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.common import Run, format_table, machine_line, ratio, set_threads, target, targets_table, toy_policy  # noqa: E402
 
-FORMATS = ("torch", "numpy", "numpy+copy")
+FORMATS = ("torch", "wire", "wire+copy")
 
 
 def synthetic_state_dict(megabytes: float, rows: int = 2048, cols: int = 1024) -> dict:
@@ -51,7 +52,7 @@ def synthetic_state_dict(megabytes: float, rows: int = 2048, cols: int = 1024) -
 
 
 def state_bytes(state_dict: dict) -> int:
-    """Total payload bytes of a name -> tensor/array mapping."""
+    """Total payload bytes of a name -> tensor mapping."""
     return int(sum(v.nbytes for v in state_dict.values()))
 
 
@@ -62,11 +63,13 @@ def bandwidths(nbytes: int, actors: int, push_s: float, copy_s: float) -> dict:
     return {"push_bytes_per_s": push, "copy_bytes_per_s": copy, "push_over_copy": ratio(push, copy)}
 
 
-def on_wire(state_dict: dict, fmt: str) -> dict:
+def on_wire(state_dict: dict, fmt: str):
+    from services.wire import to_wire
+
     if fmt == "torch":
         return state_dict
-    if fmt in ("numpy", "numpy+copy"):
-        return {k: v.detach().contiguous().numpy() for k, v in state_dict.items()}
+    if fmt in ("wire", "wire+copy"):
+        return to_wire(state_dict)
     raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
 
 
@@ -87,11 +90,12 @@ def make_receiver():
     class Receiver:
         """Receives a state dict (Ray resolves the ObjectRef argument) and reports its byte count."""
 
-        def receive(self, state_dict: dict, version: int, materialize: bool = False) -> tuple[int, int]:
-            if materialize:
-                import torch
+        def receive(self, payload, version: int, materialize: bool = False) -> tuple[int, int]:
+            from services.wire import from_wire
 
-                state_dict = {k: torch.from_numpy(v.copy()) for k, v in state_dict.items()}
+            state_dict = from_wire(payload)
+            if materialize:
+                state_dict = {k: v.clone() for k, v in state_dict.items()}
             return version, state_bytes(state_dict)
 
         def ready(self) -> bool:
@@ -129,7 +133,7 @@ def measure(name: str, state_dict: dict, actor_counts, repeats: int) -> list[dic
     for fmt in FORMATS:
         payload = on_wire(state_dict, fmt)
         for n in actor_counts:
-            push = push_seconds(receivers_all[:n], payload, nbytes, repeats, materialize=fmt == "numpy+copy")
+            push = push_seconds(receivers_all[:n], payload, nbytes, repeats, materialize=fmt == "wire+copy")
             rows.append({"state_dict": name, "bytes": nbytes, "tensors": len(state_dict), "format": fmt, "actors": n,
                          **push, "copy_s": statistics.median(copy_s), "copy_runs_s": copy_s,
                          **bandwidths(nbytes, n, push["push_s"], statistics.median(copy_s))})
@@ -172,7 +176,7 @@ def main(argv=None) -> None:
     finally:
         ray.shutdown()
     targets = [target(f"push / in-memory copy, synthetic, {r['format']} format "
-                      f"({'sent today' if r['format'] == 'torch' else 'proposed'}), {r['actors']} actor(s)",
+                      f"({'what the backend sends' if r['format'] == 'wire' else 'for comparison'}), {r['actors']} actor(s)",
                       r["push_over_copy"], 0.5)
                for r in rows if r["state_dict"].startswith("synthetic")]
     path = run.finish({"rows": rows}, targets, args.out)

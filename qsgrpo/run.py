@@ -179,10 +179,13 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer):
     return LocalRollouts(RolloutWorker(engine, make_buffer(job), tokenizer, job)), learner
 
 
-def _fetch(weights):
+def _fetch(weights) -> dict:
+    """A state dict from the learner's `export_weights()`: local, or a Ray reference to wire weights."""
     import ray
 
-    return ray.get(weights) if isinstance(weights, ray.ObjectRef) else weights
+    from services.wire import from_wire
+
+    return from_wire(ray.get(weights)) if isinstance(weights, ray.ObjectRef) else weights
 
 
 def _with_progress(callback, job: JobConfig, start: int):

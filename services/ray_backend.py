@@ -18,10 +18,12 @@ Resources and restart policy come from `JobConfig.ray` in `rollout_options`/`lea
 nowhere else.
 
 Contracts:
-- Weights go through the object store once per version: `RayLearner.export_weights()` returns the
-  ObjectRef of the learner actor's return value (never fetched by the driver); `RayRollouts.
-  push_weights` also accepts a plain state dict (a local learner) and `ray.put`s it once. Every
-  actor gets the same reference. An actor asked to roll out for a version it does not hold raises
+- Weights go through the object store once per version, as `services.wire.WireWeights` (numpy
+  arrays, which Ray hands every actor on a node as zero-copy views; torch tensors would be pickled
+  and copied per actor): `RayLearner.export_weights()` returns the ObjectRef of the learner actor's
+  return value (never fetched by the driver); `RayRollouts.push_weights` also accepts a plain state
+  dict (a local learner) and `ray.put`s it once. Every actor gets the same reference and loads
+  `from_wire(...)` of it. An actor asked to roll out for a version it does not hold raises
   `actor.worker.StaleVersionError` (the caller sees it through `ray.get`).
 - Sharding: the iteration's samples are cut into contiguous shards, as equal as possible (earlier
   shards one larger), one per actor; results are re-assembled in sample order; one `ray.get` over
@@ -61,6 +63,7 @@ from actor.groups import Group
 from buffer.base import BufferEntry, HighQualityBuffer
 from driving.schema import Sample
 from qsgrpo.config import JobConfig
+from services.wire import WireWeights, from_wire, to_wire
 
 log = logging.getLogger(__name__)
 
@@ -218,8 +221,8 @@ class RolloutActor:
         return {"pid": os.getpid(), "actor_id": ray.get_runtime_context().get_actor_id(),
                 "version": self.worker.version}
 
-    def load_weights(self, state_dict: dict, version: int) -> int:
-        self.worker.load_weights(state_dict, version)
+    def load_weights(self, weights: WireWeights | dict, version: int) -> int:
+        self.worker.load_weights(from_wire(weights), version)
         return version
 
     def rollout(self, samples: Sequence[Sample], version: int, cached: dict | None = None) -> tuple[list[Group], dict]:
@@ -276,7 +279,7 @@ class RayRollouts:
 
     def push_weights(self, weights: dict | ray.ObjectRef, version: int) -> None:
         """Every actor loads `weights` (a state dict, put once here, or a reference to one)."""
-        ref = weights if isinstance(weights, ray.ObjectRef) else ray.put(weights)
+        ref = weights if isinstance(weights, ray.ObjectRef) else ray.put(to_wire(weights))
         self._weights = (ref, version)
         self._on_actors(lambda i: self.actors[i].load_weights.remote(ref, version), range(len(self.actors)))
 
@@ -387,8 +390,11 @@ class LearnerActor:
     def update(self, groups, old: list, ref: list) -> tuple[dict, int]:
         return self.learner.update(groups, old, ref), self.learner.version
 
-    def export_weights(self) -> dict:
-        return self.learner.export_weights()
+    def export_weights(self) -> WireWeights:
+        from learner.model import state_dict_for_engine
+
+        # no snapshot copy needed: the return value is serialised into the object store right here
+        return to_wire(state_dict_for_engine(self.learner.policy))
 
     def state(self) -> dict:
         return self.learner.state()

@@ -35,6 +35,7 @@ from driving.rewards import HQ_THRESHOLD, get_reward
 from qsgrpo.config import JobConfig
 from tests.killers import KillWhenBusy
 from services.ray_backend import RayLearner, RayRollouts, actor_side_buffer, buffer_options, shard_bounds, shared_buffer
+from services.wire import from_wire
 
 REPO = Path(__file__).resolve().parents[2]
 JOB = {"name": "raytest", "mode": "qs_grpo", "benchmark": "navsim", "seed": 7, "iterations": 1, "evaluate": False,
@@ -292,7 +293,7 @@ def test_the_loop_runs_unchanged_over_ray_actors(rollouts, local_ray, job, polic
     result = train(job, rollouts, learner, samples, tokenizer)
     assert result == {"state": "succeeded", "step": 1}
     assert learner.version == 1 and rollouts.versions() == [1, 1]
-    weights = ray.get(learner.export_weights())
+    weights = from_wire(ray.get(learner.export_weights()))
     groups, _ = rollouts.rollout(samples[:2], 1)  # the actors sample with the learner's new weights
     engine_logprobs = [lp for g in groups for m in g.members for lp in m.logprobs]
     learner_logprobs = [lp for row in teacher_forced(policy_dir, weights, groups) for lp in row]
