@@ -9,18 +9,20 @@ around the pieces, without changing what runs:
     rollout        = engine sampling + scoring + search/group bookkeeping   (time_rollout)
       engine       = wall time of `engine.sample` calls (bench.common.TimedEngine)
       scoring      = wall time of the reward calls (the worker's reward function, wrapped)
-    old log-probs  = learner.old_logprobs      ref log-probs = learner.ref_logprobs
+    ref log-probs  = learner.ref_logprobs      (the old log-probs come from the update's first
+                                                forward pass, learner.update(old=None): in forward/backward)
     optimiser      = AdamW `optimizer.step`    forward/backward = time_update - optimiser
                                                 (includes collation and gradient clipping)
     weight push    = time_weight_push (export + engine reload + prefix-cache reset)
 The first iteration is reported separately (first-call costs); the table shows the mean of the rest.
 
 Part 2, side by side on the last iteration's groups (the same token tensors): a fresh learner on
-the same SFT weights runs old + ref log-probs and one update, and a bare forward+backward of the
+the same SFT weights runs ref log-probs and one update (as the loop does: old log-probs from
+its first forward pass), and a bare forward+backward of the
 same model (plain next-token cross-entropy over the same padded batches, group by group, no
 optimiser) runs on the same batches; `--repeats` alternating rounds, medians. Tokens = padded
 prompt+response positions the model processes per pass. Reported: learner tokens/s (update only,
-and old+ref+update) as ratios to the bare forward+backward (target >= 0.7).
+and ref+update) as ratios to the bare forward+backward (target >= 0.7).
 
 Prints tables and writes JSON (default bench/results/learner.json, shape in bench/common.py).
 Usage: python bench/bench_learner.py [--preset default] [--iterations 3] [--set key=value ...]
@@ -41,14 +43,13 @@ sys.path.insert(0, str(ROOT))
 from bench.common import (Run, Stopwatch, TimedEngine, format_table, machine_line, pinned_overrides,  # noqa: E402
                           pinned_policy, ratio, set_threads, target, targets_table)
 
-PHASES = ("rollout", "engine", "scoring", "old_logprobs", "ref_logprobs", "forward_backward", "optimizer",
-          "weight_push", "iteration")
+PHASES = ("rollout", "engine", "scoring", "ref_logprobs", "forward_backward", "optimizer", "weight_push", "iteration")
 
 
 def iteration_split(metrics: dict, watches: dict[str, float]) -> dict[str, float]:
     """One iteration's phases (module docstring) from its metrics row and the timer deltas."""
     return {"rollout": metrics["time_rollout"], "engine": watches["engine"], "scoring": watches["scoring"],
-            "old_logprobs": watches["old_logprobs"], "ref_logprobs": watches["ref_logprobs"],
+            "ref_logprobs": watches["ref_logprobs"],
             "forward_backward": metrics["time_update"] - watches["optimizer"], "optimizer": watches["optimizer"],
             "weight_push": metrics["time_weight_push"], "iteration": metrics["time_iteration"]}
 
@@ -84,14 +85,13 @@ def build_run(job):
 
     p = prepare_job(job)
     model_dir, tokenizer, engine, hard, rollouts, learner = p.model_dir, p.tokenizer, p.engine, p.hard, p.rollouts, p.learner
-    watches = {k: Stopwatch() for k in ("scoring", "old_logprobs", "ref_logprobs", "optimizer")}
+    watches = {k: Stopwatch() for k in ("scoring", "ref_logprobs", "optimizer")}
     worker = rollouts.worker
     if not hasattr(worker, "_reward"):
         raise RuntimeError("actor.worker.RolloutWorker no longer has `_reward`; update the scoring timer here")
     worker._reward = watches["scoring"].wrap(worker._reward)  # time the reward calls, nothing else changes
     timed = TimedEngine(worker.engine)
     worker.engine = timed
-    learner.old_logprobs = watches["old_logprobs"].wrap(learner.old_logprobs)
     learner.ref_logprobs = watches["ref_logprobs"].wrap(learner.ref_logprobs)
     learner.optimizer.step = watches["optimizer"].wrap(learner.optimizer.step)
     captured = {}
@@ -128,7 +128,8 @@ def real_run(job) -> dict:
 
 
 def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict:
-    """Learner (old + ref + update) vs bare forward+backward on the same groups, alternating, medians."""
+    """Learner (ref + update, old log-probs from its first pass) vs bare forward+backward on the same
+    groups, alternating, medians."""
     from learner.learner import Learner
     from learner.model import load_policy
     from qsgrpo.local import learner_settings
@@ -139,10 +140,10 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
     logp_s, update_s, bare_s = [], [], []
     for _ in range(repeats):
         started = time.perf_counter()
-        old, ref = learner.old_logprobs(groups), learner.ref_logprobs(groups)
+        ref = learner.ref_logprobs(groups)
         logp_s.append(time.perf_counter() - started)
         started = time.perf_counter()
-        learner.update(groups, old, ref)
+        learner.update(groups, None, ref)
         update_s.append(time.perf_counter() - started)
         started = time.perf_counter()
         bare_forward_backward(bare_model, groups, pad_id)
@@ -203,7 +204,7 @@ def main(argv=None) -> None:
     results = {"hard_samples": real["hard_samples"], "first_iteration": splits[0],
                "steady_mean": mean_split(splits[1:] or splits), "iterations": splits, "side_by_side": sbs}
     targets = [target("learner update tokens/s / bare forward+backward", sbs["update_over_bare"], 0.7),
-               target("learner (old+ref log-probs + update) tokens/s / bare forward+backward",
+               target("learner (ref log-probs + update) tokens/s / bare forward+backward",
                       sbs["learner_over_bare"], 0.7)]
     path = run.finish(results, targets, args.out)
     print(report(run.payload(results, targets)))
@@ -219,7 +220,7 @@ def report(payload: dict) -> str:
     s = r["side_by_side"]
     rows2 = [["bare forward+backward", s["bare_s"], s["bare_tokens_per_s"], 1.0],
              ["learner update (fwd+bwd+clip+AdamW)", s["update_s"], s["update_tokens_per_s"], s["update_over_bare"]],
-             ["learner old+ref log-probs + update", s["logprobs_s"] + s["update_s"], s["learner_tokens_per_s"],
+             ["learner ref log-probs + update", s["logprobs_s"] + s["update_s"], s["learner_tokens_per_s"],
               s["learner_over_bare"]]]
     text += "\n\n" + format_table(["same batch", "seconds", "tokens/s", "ratio to bare"], rows2)
     text += f"\n{s['groups']} groups, {s['responses']} responses, {s['tokens_per_pass']} padded tokens per pass"

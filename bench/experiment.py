@@ -308,7 +308,7 @@ def _engine_numbers(r: dict) -> str:
 
 def _learner_numbers(r: dict) -> str:
     st, sb = r["steady_mean"], r["side_by_side"]
-    shares = ", ".join(f"{k} {st[k] / st['iteration']:.0%}" for k in ("rollout", "old_logprobs", "ref_logprobs",
+    shares = ", ".join(f"{k} {st[k] / st['iteration']:.0%}" for k in ("rollout", "ref_logprobs",
                                                                        "forward_backward", "optimizer", "weight_push"))
     return f"{st['iteration']:.1f} s/iteration: {shares}; bare fwd+bwd {sb['bare_tokens_per_s']:.0f} tok/s"
 

@@ -1,14 +1,20 @@
 """The learner: owns the trainable policy, the frozen reference, the optimiser; runs SPEC 6's update.
 
-One iteration: `old_logprobs(groups)` and `ref_logprobs(groups)` by teacher forcing (no grad),
-then `update(groups, old, ref)` takes `updates_per_iteration` AdamW steps on the mini-batch, bumps
-the policy version once, and returns metrics; `export_weights()` gives the engines the new weights.
+One iteration: `ref_logprobs(groups)` by teacher forcing (no grad), then `update(groups, old, ref)`
+takes `updates_per_iteration` AdamW steps on the mini-batch, bumps the policy version once, and
+returns metrics; `export_weights()` gives the engines the new weights. The old log-probs are
+teacher-forced under pi_old too: either passed in (`old_logprobs(groups)`, a separate no-grad pass)
+or, with `old=None`, taken from the first step's own forward pass, which runs under pi_old's
+weights (no optimiser step has happened yet), so they are the same numbers without a second pass.
 The loss is `learner.algos` (per-response token mean, group mean, mini-batch mean); gradients are
 accumulated group by group, which equals the mini-batch mean's gradient with one group in memory.
 
 Contracts and settled points:
 - Both models stay in eval mode (no dropout), so the first step's log-probs equal pi_old's and
   rho = 1 exactly there (SPEC 6); the reference has requires_grad False and is never stepped.
+- `old=None`: a group's old log-probs are captured (detached) at its first forward pass. A step
+  that is skipped part-way (NaN guard) takes no optimiser step, so groups it did not reach are
+  captured by the next step, still under pi_old.
 - Learning rate: linear warm-up over `ceil(warmup_ratio * total_steps)` steps, the k-th step (0-based)
   at (k+1)/W of the peak, so no step runs at lr 0 (departure from HF's schedule, which starts at 0);
   then constant or cosine decay to 0 at `total_steps`.
@@ -134,24 +140,26 @@ class Learner:
         return self._teacher_forced(self.reference, groups)
 
     def _check(self, groups, old, ref) -> None:
-        if not groups or len(old) != len(groups) or len(ref) != len(groups):
-            raise ValueError(f"{len(groups)} groups, {len(old)} old and {len(ref)} ref log-prob tensors")
+        n_old = len(groups) if old is None else len(old)
+        if not groups or n_old != len(groups) or len(ref) != len(groups):
+            raise ValueError(f"{len(groups)} groups, {n_old} old and {len(ref)} ref log-prob tensors")
         for i, g in enumerate(groups):
             if g.version is not None and g.version != self.version:
                 raise StaleGroupError(f"group {i} is from version {g.version}, learner holds {self.version}")
             shape = (len(g.responses), max(len(r) for r in g.responses))
-            if tuple(old[i].shape) != shape or tuple(ref[i].shape) != shape:
+            if (old is not None and tuple(old[i].shape) != shape) or tuple(ref[i].shape) != shape:
                 raise ValueError(f"group {i}: expected log-probs of shape {shape}")
 
-    def update(self, groups: Sequence[TrainGroup], old: Sequence[torch.Tensor],
+    def update(self, groups: Sequence[TrainGroup], old: Sequence[torch.Tensor] | None,
                ref: Sequence[torch.Tensor]) -> dict[str, float]:
-        """`updates_per_iteration` steps on the mini-batch, then version += 1. Returns metrics."""
+        """`updates_per_iteration` steps on the mini-batch, then version += 1. Returns metrics.
+        `old=None`: old log-probs from the first step's forward pass (module docstring)."""
         self._check(groups, old, ref)
         s = self.settings
         prepared = [
-            (self._batch(g), o.to(self.device), r.to(self.device),
-             group_advantages(torch.tensor(g.rewards, dtype=torch.float32, device=self.device), s.adv_eps))
-            for g, o, r in zip(groups, old, ref)
+            [self._batch(g), None if old is None else old[i].to(self.device), ref[i].to(self.device),
+             group_advantages(torch.tensor(g.rewards, dtype=torch.float32, device=self.device), s.adv_eps)]
+            for i, g in enumerate(groups)
         ]
         steps = [self._step(prepared) for _ in range(s.updates_per_iteration)]
         self.version += 1
@@ -163,15 +171,22 @@ class Learner:
         self.optimizer.zero_grad(set_to_none=True)
         lr = self.optimizer.param_groups[0]["lr"]
         losses, stats = [], []
-        for batch, old, ref, adv in prepared:
+        for item in prepared:
+            batch, old, ref, adv = item
             logp, mask = continuation_logprobs(self.policy, batch)
+            captured = old is None
+            if captured:  # no optimiser step yet: this forward pass runs under pi_old
+                old = logp.detach()
             # a non-finite old/ref log-prob or advantage can leave the loss finite (a clipped or
             # zero-weighted term) and still say nothing true: the step is skipped, not taken.
-            if not (torch.isfinite(old[mask]).all() and torch.isfinite(ref[mask]).all() and torch.isfinite(adv).all()):
+            if not ((captured or torch.isfinite(old[mask]).all()) and torch.isfinite(ref[mask]).all()
+                    and torch.isfinite(adv).all()):
                 return self._skip(lr, "inputs")
             loss, group_stats = policy_loss(logp, old, ref, adv, mask, s.clip_eps, s.beta)
-            if not torch.isfinite(loss):
+            if not torch.isfinite(loss):  # a non-finite forward pass lands here, captured or not
                 return self._skip(lr, "loss")
+            if captured:
+                item[1] = old
             (loss / len(prepared)).backward()
             losses.append(loss.detach())
             stats.append(group_stats)

@@ -3,8 +3,9 @@
 Each iteration: pi_old = the learner's current version (the engines hold exactly it) -> a
 mini-batch of hard samples -> the rollout side builds one group per sample (no-cache branch:
 MCTS; cache branch: direct rollouts against the buffer; or plain GRPO groups) -> the learner
-recomputes old and reference log-probs and updates -> the new weights go to every engine before
-the next iteration. The loop only calls named methods of a `Rollouts` backend and the learner;
+recomputes reference log-probs and updates (the old log-probs come from the update's first
+forward pass, under pi_old: learner.learner) -> the new weights go to every engine before the
+next iteration. The loop only calls named methods of a `Rollouts` backend and the learner;
 `services/ray_backend.py` provides the same methods over Ray actors, so this code is the same
 on one CPU and on a Ray cluster of GPU nodes.
 
@@ -65,10 +66,9 @@ def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], t
         groups, rollout_stats = rollouts.rollout(batch, learner.version)            # pi_old = current version
         t1 = time.perf_counter()
         train_groups = [to_train_group(g) for g in groups if g.members]
-        old = learner.old_logprobs(train_groups)                                   # teacher-forced under pi_old
-        ref = learner.ref_logprobs(train_groups)
+        ref = learner.ref_logprobs(train_groups)                                   # teacher-forced, frozen reference
         t_logp = time.perf_counter()
-        update = learner.update(train_groups, old, ref)                            # clipped, KL-regularised steps
+        update = learner.update(train_groups, None, ref)  # clipped, KL-regularised; pi_old log-probs from its 1st pass
         t2 = time.perf_counter()
         rollouts.push_weights(learner.export_weights(), learner.version)           # before the next iteration
         t3 = time.perf_counter()

@@ -148,8 +148,8 @@ def test_bandwidths_by_hand():
 def test_synthetic_state_dict_size_and_wire_formats():
     sd = bench_weight_push.synthetic_state_dict(0.01, rows=10, cols=25)  # 1000-byte tensors -> 10 of them
     assert len(sd) == 10 and bench_weight_push.state_bytes(sd) == 10_000
-    as_numpy = bench_weight_push.on_wire(sd, "numpy")
-    assert bench_weight_push.state_bytes(as_numpy) == 10_000 and type(next(iter(as_numpy.values()))).__name__ == "ndarray"
+    wire = bench_weight_push.on_wire(sd, "wire")
+    assert wire.nbytes == 10_000 and type(next(iter(wire.arrays.values()))).__name__ == "ndarray"
     assert bench_weight_push.on_wire(sd, "torch") is sd
     with pytest.raises(ValueError):
         bench_weight_push.on_wire(sd, "pickle")
@@ -158,7 +158,7 @@ def test_synthetic_state_dict_size_and_wire_formats():
 # ----------------------------------------------------------------------------------- learner
 def test_iteration_split_by_hand():
     metrics = {"time_rollout": 5.0, "time_update": 2.0, "time_weight_push": 0.5, "time_iteration": 9.0}
-    watches = {"engine": 4.0, "scoring": 0.5, "old_logprobs": 0.7, "ref_logprobs": 0.8, "optimizer": 0.25}
+    watches = {"engine": 4.0, "scoring": 0.5, "ref_logprobs": 0.8, "optimizer": 0.25}
     s = bench_learner.iteration_split(metrics, watches)
     assert s["forward_backward"] == 1.75 and s["optimizer"] == 0.25 and s["rollout"] == 5.0
     assert set(s) == set(bench_learner.PHASES)

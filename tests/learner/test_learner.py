@@ -91,6 +91,48 @@ def test_update_matches_a_hand_written_step():
         assert torch.allclose(p, q, atol=1e-7), name
 
 
+@pytest.mark.parametrize("updates", [1, 3])
+def test_old_none_takes_the_old_logprobs_from_the_first_forward_pass(updates):
+    """SPEC 6's old log-probs without a separate pass: the same update, bit for bit."""
+    explicit, reused = make_learner(updates_per_iteration=updates), make_learner(updates_per_iteration=updates)
+    groups = groups_of()
+    a = explicit.update(groups, explicit.old_logprobs(groups), explicit.ref_logprobs(groups))
+    b = reused.update(groups, None, reused.ref_logprobs(groups))
+    assert b["first_step_ratio_dev"] == 0.0  # rho = 1 exactly on the first step
+    assert b["steps_taken"] == updates and a["loss"] == b["loss"] and a["kl_mean"] == b["kl_mean"]
+    assert same(weights(explicit.policy), weights(reused.policy))
+
+
+def test_old_none_after_a_step_skipped_part_way_captures_the_rest_under_pi_old():
+    """Step 1 dies on group 2's forward (NaN): nothing moved, so step 2 captures group 2 then."""
+    def poison_group_2_in_step_1():
+        seen = {"group_2": False, "step_2": False}
+
+        def hook(module, args, out):  # group 1 has 4 responses, group 2 has 3 (groups_of)
+            if out.shape[0] == 4 and seen["group_2"]:
+                seen["step_2"] = True
+            if out.shape[0] == 3 and not seen["step_2"]:
+                seen["group_2"] = True
+                return out * float("nan")
+            return out
+        return hook
+
+    explicit, reused = make_learner(updates_per_iteration=2), make_learner(updates_per_iteration=2)
+    groups = groups_of()
+    old = explicit.old_logprobs(groups)
+    results = []
+    for learner, given in ((explicit, old), (reused, None)):
+        ref = learner.ref_logprobs(groups)
+        handle = learner.policy.model.norm.register_forward_hook(poison_group_2_in_step_1())  # (B, L, H)
+        results.append(learner.update(groups, given, ref))
+        handle.remove()
+    for metrics in results:
+        assert metrics["steps_skipped"] == 1 and metrics["skipped_nonfinite_loss"] == 1
+        assert metrics["steps_taken"] == 1
+    assert results[0]["loss"] == results[1]["loss"]
+    assert same(weights(explicit.policy), weights(reused.policy))
+
+
 def test_reference_never_changes():
     learner = make_learner(lr=5e-3, updates_per_iteration=2)
     ref_before, pol_before = weights(learner.reference), weights(learner.policy)
