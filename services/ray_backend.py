@@ -373,8 +373,10 @@ class LearnerActor:
     """One `learner.learner.Learner` (policy, reference, optimiser) in its own Ray worker process."""
 
     def __init__(self, job: JobConfig, model_dir: str):
+        from qsgrpo.local import apply_cpu_threads
         from qsgrpo.run import seed_everything
 
+        apply_cpu_threads(job)
         seed_everything(job.seed)
         self.learner = build_learner(job, model_dir)
 
