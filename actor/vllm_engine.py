@@ -87,6 +87,24 @@ def _is_multimodal(model_dir: str) -> bool:
     return getattr(AutoConfig.from_pretrained(model_dir), "vision_config", None) is not None
 
 
+class _DropRotaryReloadWarning:
+    """vLLM's layer-wise reload warns "RotaryEmbedding: Failed to load weights" on every weight load:
+    the rotary cos/sin cache is computed, not a weight, so no checkpoint holds it and vLLM puts the
+    computed one back (the log-prob agreement tests check the result). Only that line is dropped."""
+
+    @staticmethod
+    def filter(record) -> bool:
+        return not str(record.msg).endswith("Failed to load weights") or record.args != ("RotaryEmbedding",)
+
+
+def _quiet_rotary_reload_warning() -> None:
+    import logging
+
+    logger = logging.getLogger("vllm.model_executor.model_loader.reload.layerwise")
+    if not any(isinstance(f, _DropRotaryReloadWarning) for f in logger.filters):
+        logger.addFilter(_DropRotaryReloadWarning())
+
+
 class VLLMEngine:
     """`RolloutEngine` backed by vLLM. One instance per policy; not thread-safe."""
 
@@ -99,6 +117,7 @@ class VLLMEngine:
         if vllm.envs.VLLM_ENABLE_V1_MULTIPROCESSING == self.config.in_process:
             raise RuntimeError("vLLM's engine mode is fixed by the first engine of this process; "
                                f"cannot start one with in_process={self.config.in_process}")
+        _quiet_rotary_reload_warning()
         self.model_dir = str(model_dir)
         self.multimodal = _is_multimodal(self.model_dir)
         started = time.perf_counter()

@@ -35,13 +35,17 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def prepare_policy(job: JobConfig) -> tuple[Path, Path | None]:
-    """(SFT model dir, data dir of the toy splits or None when the job names its own model)."""
+def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path | None]:
+    """(SFT model dir, data dir of the toy splits or None when the job names its own model).
+    `progress`: show the SFT bar when the toy policy has to be built (the first run only)."""
     if job.policy.model_path is not None:
         return Path(job.policy.model_path), None
-    from policy.build import build
+    from policy.build import PRESETS, build, cached
 
-    built = build(job.policy.preset, job.policy.cache_dir, progress=False)
+    if cached(PRESETS[job.policy.preset], job.policy.cache_dir) is None:
+        log.info("building the toy policy %r into %s (once; the default preset takes about 10 min on 2 CPUs)",
+                 job.policy.preset, job.policy.cache_dir)
+    built = build(job.policy.preset, job.policy.cache_dir, progress=progress)
     return built.model_dir, built.splits["train"].parent
 
 
@@ -59,6 +63,8 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> li
         if not cached.exists():
             from policy.evaluate import evaluate_samples
 
+            log.info("selecting hard samples: greedy SFT responses to %d train samples (once per policy and rule)",
+                     d.selection_samples)
             pool = load_jsonl(data_dir / "train.jsonl")[: d.selection_samples]
             _, records = evaluate_samples(engine, tokenizer, pool, job.benchmark)
             hard = set(_hard_ids(job, records))
@@ -110,7 +116,7 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(job.model_dump_json(indent=2))
 
-    p = prepare_job(job)
+    p = prepare_job(job, progress)
     data_dir, tokenizer, engine, hard, rollouts, learner = p.data_dir, p.tokenizer, p.engine, p.hard, p.rollouts, p.learner
     start = resume_step(job, learner) if resume else 0
     if start:
@@ -146,12 +152,12 @@ class JobPieces:
     learner: object
 
 
-def prepare_job(job: JobConfig) -> JobPieces:
+def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
     """Seed, SFT policy, tokenizer, engine, hard samples, then the rollout/learner backend."""
     from policy.tokenizer import load_tokenizer
 
     seed_everything(job.seed)
-    model_dir, data_dir = prepare_policy(job)
+    model_dir, data_dir = prepare_policy(job, progress)
     tokenizer = load_tokenizer(model_dir)
     engine = make_engine(job, str(model_dir))
     hard = hard_samples(job, engine, tokenizer, data_dir)

@@ -282,3 +282,16 @@ def test_vlm_frames_reach_vllm_as_multimodal_data_and_match_the_learner(tiny_vlm
     for b, c in enumerate(out):
         assert c.logprobs == pytest.approx(learner[b, : len(c.token_ids)].tolist(), abs=1e-3)
         assert scored[b] == pytest.approx(c.logprobs, abs=1e-4)
+
+
+def test_only_the_rotary_cache_reload_warning_is_dropped():
+    import logging
+
+    from actor.vllm_engine import _DropRotaryReloadWarning
+
+    def record(msg, args):
+        return logging.LogRecord("vllm", logging.WARNING, __file__, 1, msg, args, None)
+
+    assert not _DropRotaryReloadWarning.filter(record("%s: Failed to load weights", ("RotaryEmbedding",)))
+    assert _DropRotaryReloadWarning.filter(record("%s: Failed to load weights", ("QKVParallelLinear",)))
+    assert _DropRotaryReloadWarning.filter(record("anything else", None))
