@@ -213,6 +213,22 @@ def verdicts(agg: dict, tags: list[str]) -> list[str]:
     return lines
 
 
+def per_seed_table(report: dict, tags: list[str]) -> list[str]:
+    """Final held-out hard reward of every run, by seed; the runs of one seed see the same
+    mini-batches (qsgrpo.loop.minibatch), so the columns' differences are paired."""
+    final = {(r["tag"], r["seed"]): r["curve"][-1][1] for r in report["runs"] if r["curve"]}
+    seeds = sorted({seed for _, seed in final})
+    grpo, qs = tags[0], tags[1:]
+    head = ["seed", *tags, *[f"{q} - {grpo}" for q in qs]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for seed in seeds:
+        row = [final.get((t, seed)) for t in tags]
+        diffs = [None if a is None or row[0] is None else a - row[0] for a in row[1:]]
+        lines.append("| " + " | ".join([str(seed), *("-" if v is None else f"{v:.3f}" for v in row),
+                                        *("-" if d is None else f"{round(d, 3) + 0.0:+.3f}" for d in diffs)]) + " |")
+    return lines
+
+
 def render_block(report: dict) -> str:
     agg, probe, cfg = report["aggregate"], report["probe"], report["config"]
     tags = list(agg["budget"])
@@ -243,6 +259,8 @@ def render_block(report: dict) -> str:
                      f"{pm(b['wall_s'], 0)} | {pm(b['searches'], 1)} | {pm(b['buffer_hits'], 1)} | {pm(b['buffer_size_end'], 1)} |")
     lines += ["", "### Targets (rule: beyond the seed spread = difference of means > sum of the two seed std's)", "",
               *verdicts(agg, tags), "",
+              "Held-out hard reward of the final policy by seed (the runs of one seed train on the same "
+              "mini-batches, so the differences are paired):", "", *per_seed_table(report, tags), "",
               f"### Search probe at the SFT policy ({probe['samples']} hard training samples)", "",
               "Early stopping off; 'equal tokens' = as many direct samples (in sampling order) as fit in the "
               f"tokens the search generated for that sample (pool of {probe['pool_per_sample']} per sample; "

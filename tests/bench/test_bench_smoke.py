@@ -279,3 +279,14 @@ def test_render_benches_lists_every_target(tmp_path):
     assert "mean 1.500 s, median 1.250 s, p90 2.000 s" in text
     assert "| latency | latency under 2 s | 1.500 | <= 2.0 | yes |" in text
     assert "`bench/bench_engine.py` | not run" in text
+
+
+def test_per_seed_table_pairs_runs_by_seed():
+    runs = [{"tag": "grpo", "seed": 0, "curve": [[0, 0.5, 1.0], [4, 0.70, 1.0]]},
+            {"tag": "qs_grpo", "seed": 0, "curve": [[0, 0.5, 1.0], [4, 0.75, 1.0]]},
+            {"tag": "grpo", "seed": 1, "curve": [[0, 0.5, 1.0], [4, 0.80, 1.0]]},
+            {"tag": "qs_grpo", "seed": 1, "curve": []}]
+    lines = experiment.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])
+    assert lines[0] == "| seed | grpo | qs_grpo | qs_grpo - grpo |"
+    assert lines[2] == "| 0 | 0.700 | 0.750 | +0.050 |"
+    assert lines[3] == "| 1 | 0.800 | - | - |"
