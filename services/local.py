@@ -60,13 +60,20 @@ class Child:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def stop(self, timeout_s: float = 30.0) -> None:
+    def stop(self, timeout_s: float = 20.0) -> None:
+        self.terminate()
+        self.finish(time.monotonic() + timeout_s)
+
+    def terminate(self) -> None:
         if self.alive():
             self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                pass
+
+    def finish(self, deadline: float) -> None:
+        """Wait for the child until `deadline` (time.monotonic), then SIGKILL its process group."""
+        try:
+            self.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
         try:  # whatever the child left in its process group
             os.killpg(self.proc.pid, signal.SIGKILL)
         except (ProcessLookupError, PermissionError):
@@ -219,9 +226,14 @@ def start_all(args: argparse.Namespace) -> tuple[list[Child], dict[str, str]]:
     return children, secret
 
 
-def stop_all(children: list[Child]) -> None:
+def stop_all(children: list[Child], timeout_s: float = 20.0) -> None:
+    """Stop every child at once (newest first), with one shared grace period before SIGKILL:
+    stopping them one by one let a slow Ray head push the whole shutdown past a minute."""
     for child in reversed(children):
-        child.stop()
+        child.terminate()
+    deadline = time.monotonic() + timeout_s
+    for child in reversed(children):
+        child.finish(deadline)
 
 
 def banner(children: list[Child], secret: dict[str, str]) -> str:

@@ -64,3 +64,17 @@ def test_local_stack_starts_serves_and_stops(tmp_path):
         code = proc.wait(timeout=60)
     assert code == 0
     assert not any(_listening(p) for p in (api_port, dash_port, redis_port))
+
+
+def test_stop_all_shares_one_grace_period_then_kills_what_ignores_sigterm():
+    from services.local import spawn, stop_all
+
+    stubborn = [spawn(f"stubborn-{i}", ["sh", "-c", "trap '' TERM; sleep 100 & wait; sleep 100"], "-")
+                for i in range(3)]
+    time.sleep(0.3)  # let the shells install their traps
+    started = time.monotonic()
+    stop_all(stubborn, timeout_s=1.0)
+    took = time.monotonic() - started
+    assert all(not c.alive() for c in stubborn)
+    assert all(c.proc.returncode == -signal.SIGKILL for c in stubborn)
+    assert took < 3.0  # one shared second, not one per child
