@@ -260,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     children, secret = start_all(_parse(argv))
     print(banner(children, secret), flush=True)
     signal.signal(signal.SIGTERM, _interrupt)
+    # also when started with SIGINT ignored (a background job of a non-interactive shell inherits
+    # SIG_IGN, and Python then leaves it so): Ctrl-C / SIGINT must always stop everything
+    signal.signal(signal.SIGINT, _interrupt)
     try:
         while all(child.alive() for child in children):
             time.sleep(0.5)

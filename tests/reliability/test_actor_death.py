@@ -56,7 +56,7 @@ def local_ray():
     import ray
 
     env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, namespace="qsgrpo-actor-death",
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, namespace="qsgrpo-actor-death",
              runtime_env={"env_vars": env})
     yield
     ray.shutdown()

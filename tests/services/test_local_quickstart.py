@@ -61,7 +61,12 @@ def test_local_stack_starts_serves_and_stops(tmp_path):
         assert (tmp_path / "data" / "redis" / "appendonlydir").is_dir()  # AOF on
     finally:
         proc.send_signal(signal.SIGINT)
-        code = proc.wait(timeout=60)
+        try:
+            code = proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # never leave the stack running for later tests
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=60)
+            raise
     assert code == 0
     assert not any(_listening(p) for p in (api_port, dash_port, redis_port))
 
