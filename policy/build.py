@@ -18,6 +18,7 @@ import ast
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import shutil
 import time
@@ -30,6 +31,8 @@ import torch
 
 from policy.sft import SFTConfig
 from policy.toymodel import MODEL_SIZES, ModelSize
+
+log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 HASHED_SOURCES = (
@@ -132,6 +135,8 @@ def build_preset(preset: Preset, cache_dir: str | Path, force: bool = False, pro
     if not force and (hit := cached(preset, cache_dir)) is not None:
         return hit
     root = Path(cache_dir) / preset.name
+    log.info("building the toy policy %r into %s (once: later calls reuse it; the default preset takes "
+             "about 10 min on 2 CPUs)", preset.name, root)
     tmp = root.with_name(f"{root.name}.building-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)

@@ -40,11 +40,8 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
     `progress`: show the SFT bar when the toy policy has to be built (the first run only)."""
     if job.policy.model_path is not None:
         return Path(job.policy.model_path), None
-    from policy.build import PRESETS, build, cached
+    from policy.build import build
 
-    if cached(PRESETS[job.policy.preset], job.policy.cache_dir) is None:
-        log.info("building the toy policy %r into %s (once; the default preset takes about 10 min on 2 CPUs)",
-                 job.policy.preset, job.policy.cache_dir)
     built = build(job.policy.preset, job.policy.cache_dir, progress=progress)
     return built.model_dir, built.splits["train"].parent
 
