@@ -11,7 +11,8 @@
    ("equal tokens"). Per method: tokens and responses per sample, mean best reward, and the
    fraction of samples with a response >= delta for delta = SPEC delta_hq and `--low-threshold`.
 3. For every seed: `qsgrpo train` (its own process) with mode grpo, with qs_grpo at the SPEC
-   delta_hq, and with qs_grpo at `--low-threshold` (buffer.hq_threshold), all at the same number of
+   delta_hq, with qs_grpo at `--low-threshold` (buffer.hq_threshold) and with every `--variant`
+   (qs_grpo with more JobConfig overrides, e.g. a search budget), all at the same number of
    iterations and hard samples per iteration, all pinned to the policy and hard subset of step 1
    (policy.model_path, data.hard_split: no job rebuilds the policy). `--jobs` run at once.
 4. Greedy evaluation (policy.evaluate, as qsgrpo.run.evaluate_sets does it) of the SFT policy and of
@@ -49,23 +50,47 @@ METRICS = [("reward_mean", "reward", 1.0), ("l2_1s", "L2 1s", 1.0), ("l2_2s", "L
 
 
 # --------------------------------------------------------------------------------- training runs
-def run_specs(seeds: list[int], spec_threshold: float, low: float | None) -> list[dict]:
+def parse_variant(text: str) -> dict:
+    """`--variant "TAG:key=value,key=value"` -> a qs_grpo run spec's tag and JobConfig overrides."""
+    import yaml
+
+    tag, sep, pairs = text.partition(":")
+    if not sep or not tag.strip():
+        raise ValueError(f"--variant {text!r}: expected 'TAG:key=value[,key=value...]'")
+    overrides = {}
+    for pair in filter(None, (p.strip() for p in pairs.split(","))):
+        key, eq, value = pair.partition("=")
+        if not eq or not key.strip():
+            raise ValueError(f"--variant {text!r}: {pair!r} is not key=value")
+        overrides[key.strip()] = yaml.safe_load(value)
+    return {"tag": tag.strip(), "overrides": overrides}
+
+
+def run_specs(seeds: list[int], spec_threshold: float, low: float | None, variants: list[dict] = ()) -> list[dict]:
+    """Per seed: grpo, qs_grpo at the SPEC delta_hq, qs_grpo at `low` (if any), then every variant;
+    grpo first, since the verdicts compare every later tag with it."""
+    extra = ([{"tag": f"qs_grpo d={low}", "overrides": {"buffer.hq_threshold": low}}] if low is not None else []) + list(variants)
     specs = []
     for seed in seeds:
-        specs.append({"tag": "grpo", "mode": "grpo", "seed": seed, "threshold": None})
-        specs.append({"tag": f"qs_grpo d={spec_threshold}", "mode": "qs_grpo", "seed": seed, "threshold": None})
-        if low is not None:
-            specs.append({"tag": f"qs_grpo d={low}", "mode": "qs_grpo", "seed": seed, "threshold": low})
+        specs.append({"tag": "grpo", "mode": "grpo", "seed": seed, "overrides": {}})
+        specs.append({"tag": f"qs_grpo d={spec_threshold}", "mode": "qs_grpo", "seed": seed, "overrides": {}})
+        specs += [{"tag": v["tag"], "mode": v["overrides"].get("mode", "qs_grpo"), "seed": seed, "overrides": v["overrides"]}
+                  for v in extra]
     return specs
+
+
+def run_slug(spec: dict) -> str:
+    """A file-name-safe name of one run: its tag and seed."""
+    tag = "".join(c if c.isalnum() or c in ".-" else "-" for c in spec["tag"].replace("=", ""))
+    return f"{tag}-s{spec['seed']}"
 
 
 def run_one(spec: dict, base: dict, work: Path) -> dict:
     """One `qsgrpo train` process; its summary, metrics rows, evaluations and wall seconds."""
-    slug = f"{spec['mode']}-{'spec' if spec['threshold'] is None else spec['threshold']}-s{spec['seed']}"
+    slug = run_slug(spec)
     out = work / slug
-    overrides = {**base, "mode": spec["mode"], "seed": spec["seed"], "out_dir": str(out), "name": f"exp-{slug}"}
-    if spec["threshold"] is not None:
-        overrides["buffer.hq_threshold"] = spec["threshold"]
+    overrides = {**base, **spec["overrides"], "mode": spec["mode"], "seed": spec["seed"], "out_dir": str(out),
+                 "name": f"exp-{slug}"}
     out.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     started = time.perf_counter()
@@ -229,6 +254,13 @@ def per_seed_table(report: dict, tags: list[str]) -> list[str]:
     return lines
 
 
+def variant_note(report: dict) -> str:
+    """' Runs with their own overrides: TAG (key = value, ...); ...' for the Scale paragraph, or ''."""
+    own = {r["tag"]: r.get("overrides") or {} for r in report["runs"]}
+    parts = [f"{tag} ({', '.join(f'{k} = {v}' for k, v in o.items())})" for tag, o in own.items() if o]
+    return f" Runs with their own overrides: {'; '.join(parts)}." if parts else ""
+
+
 def render_block(report: dict) -> str:
     agg, probe, cfg = report["aggregate"], report["probe"], report["config"]
     tags = list(agg["budget"])
@@ -244,7 +276,7 @@ def render_block(report: dict) -> str:
              f"G = {cfg['job']['group']['g']}, K = {cfg['job']['search']['k']}, B = {cfg['job']['search']['b']}, "
              f"D = {cfg['job']['search']['d']}, max {cfg['job']['search']['max_tokens']} tokens per response, "
              f"lr {cfg['job']['optim']['lr']}, {cfg['job']['optim']['updates_per_iteration']} update(s) per iteration; "
-             f"seeds {cfg['seeds']}. Greedy evaluation on the first {agg['held_out']['n']} held-out (test split) "
+             f"seeds {cfg['seeds']}.{variant_note(report)} Greedy evaluation on the first {agg['held_out']['n']} held-out (test split) "
              f"samples and their hard subset ({agg['held_out_hard']['n']} samples, hard by the SFT policy's greedy "
              f"result). Cells: mean ± sample std over seeds (SFT is deterministic).", "",
              f"### Held-out hard set ({agg['held_out_hard']['n']} samples)", "", *eval_table(agg["held_out_hard"]), "",
@@ -360,6 +392,9 @@ def parse_args(argv=None):
     parser.add_argument("--eval-samples", type=int, default=100, help="held-out (test split) samples evaluated")
     parser.add_argument("--eval-every", type=int, default=0, help="checkpoint (and evaluate) every N iterations; 0: at the end")
     parser.add_argument("--low-threshold", type=float, default=1.7, help="the lower delta_hq also run (<= 0: none)")
+    parser.add_argument("--variant", action="append", default=[], metavar="TAG:KEY=VALUE[,KEY=VALUE]",
+                        help="one more qs_grpo run per seed with these JobConfig overrides, e.g. "
+                             "'qs_grpo K=12 B=4:search.k=12,search.b=4'")
     parser.add_argument("--probe-samples", type=int, default=16)
     parser.add_argument("--jobs", type=int, default=2, help="training processes at once")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="more JobConfig overrides")
@@ -421,16 +456,20 @@ def main(argv=None) -> None:
 
     started, machine = time.time(), machine_info()
     seeds = [int(s) for s in args.seeds.split(",")]
+    variants = [parse_variant(v) for v in args.variant]  # a malformed one fails before any work
     work = Path(args.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     built = toy_policy(args.preset, args.cache_dir)
     base = base_overrides(args)
     job = load_config(overrides={**base, "out_dir": str(work / "prepare"), "name": "exp-prepare"})
+    for v in variants:  # an unknown or invalid override fails here, not after the probe
+        load_config(overrides={**base, **v["overrides"], "out_dir": str(work / "prepare"), "name": "exp-prepare"})
     low = args.low_threshold if args.low_threshold > 0 else None
-    thresholds = [job.hq_threshold] + ([low] if low is not None else [])
+    own = [v["overrides"]["buffer.hq_threshold"] for v in variants if "buffer.hq_threshold" in v["overrides"]]
+    thresholds = list(dict.fromkeys([job.hq_threshold] + ([low] if low is not None else []) + own))
     prepared = prepare(job, args, thresholds, work)
     print(f"probe done after {time.time() - started:.0f} s", flush=True)
-    specs = run_specs(seeds, job.hq_threshold, low)
+    specs = run_specs(seeds, job.hq_threshold, low, variants)
     pinned = {**base, **pinned_overrides(prepared["pinned"])}
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         runs = list(pool.map(lambda spec: run_one(spec, pinned, work), specs))

@@ -218,6 +218,22 @@ def test_method_row_and_beyond_spread():
     assert experiment.beyond_spread({"mean": None, "std": None}, b) is None
 
 
+def test_variant_parsing_and_run_specs():
+    v = experiment.parse_variant("qs_grpo K=12 B=4: search.k=12, search.b=4,buffer.hq_threshold=1.6")
+    assert v == {"tag": "qs_grpo K=12 B=4", "overrides": {"search.k": 12, "search.b": 4, "buffer.hq_threshold": 1.6}}
+    for bad in ("no colon", ":search.k=12", "t:search.k"):
+        with pytest.raises(ValueError, match="--variant"):
+            experiment.parse_variant(bad)
+    specs = experiment.run_specs([0, 1], 2.05, 1.6, [v])
+    assert [(s["tag"], s["seed"]) for s in specs[:4]] == [("grpo", 0), ("qs_grpo d=2.05", 0), ("qs_grpo d=1.6", 0),
+                                                          ("qs_grpo K=12 B=4", 0)]
+    assert len(specs) == 8 and specs[2]["overrides"] == {"buffer.hq_threshold": 1.6} and specs[3]["mode"] == "qs_grpo"
+    slugs = {experiment.run_slug(s) for s in specs}
+    assert len(slugs) == 8 and all(c.isalnum() or c in ".-" for slug in slugs for c in slug)
+    assert experiment.variant_note({"runs": specs[:2]}) == ""
+    assert "qs_grpo K=12 B=4 (search.k = 12, search.b = 4, buffer.hq_threshold = 1.6)" in experiment.variant_note({"runs": specs})
+
+
 def test_probe_table_and_write_doc_keep_outside_text(tmp_path):
     row = search_probe.method_row("direct", [{"tokens": 10, "responses": 2, "best": 2.1}], [2.05])
     probe = {"thresholds": [2.05], "g_direct": row, "variants": [{"search": row, "direct_equal_tokens": row}]}
