@@ -224,15 +224,15 @@ def plot_curves(runs: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def verdicts(agg: dict, tags: list[str]) -> list[str]:
-    hard = agg["held_out_hard"]
+def verdicts(agg: dict, tags: list[str], split: str = "held_out_hard") -> list[str]:
+    hard, label = agg[split], {"held_out_hard": "held-out hard", "held_out": "full held-out"}[split]
     grpo, qs = tags[0], tags[1:]
     pairs = [(q, grpo) for q in qs] + [(t, "SFT") for t in tags]
     lines = []
     for a, b in pairs:
         x, y = hard[a]["reward_mean"], hard[b]["reward_mean"]
         diff = None if x["mean"] is None or y["mean"] is None else x["mean"] - y["mean"]
-        lines.append(f"- {a} vs {b}, held-out hard reward: {x['mean']:.3f} vs {y['mean']:.3f} "
+        lines.append(f"- {a} vs {b}, {label} reward: {x['mean']:.3f} vs {y['mean']:.3f} "
                      f"(difference {diff:+.3f}, seed std {x['std']:.3f} / {y['std']:.3f}) — "
                      f"beats it beyond the seed spread: **{'yes' if beyond_spread(x, y) else 'no'}**")
     return lines
@@ -246,11 +246,21 @@ def per_seed_table(report: dict, tags: list[str]) -> list[str]:
     grpo, qs = tags[0], tags[1:]
     head = ["seed", *tags, *[f"{q} - {grpo}" for q in qs]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    columns: list[list[float | None]] = [[] for _ in head[1:]]
     for seed in seeds:
         row = [final.get((t, seed)) for t in tags]
         diffs = [None if a is None or row[0] is None else a - row[0] for a in row[1:]]
+        for column, value in zip(columns, row + diffs):
+            column.append(value)
         lines.append("| " + " | ".join([str(seed), *("-" if v is None else f"{v:.3f}" for v in row),
                                         *("-" if d is None else f"{round(d, 3) + 0.0:+.3f}" for d in diffs)]) + " |")
+    if len(seeds) > 1:  # the paired differences' mean ± std and how many seeds have the qs_grpo run ahead
+        cells = [pm(mean_spread(c)) for c in columns[: len(tags)]]
+        for c in columns[len(tags):]:
+            s, known = mean_spread(c), [d for d in c if d is not None]
+            cells.append("-" if s["mean"] is None else
+                         f"{s['mean']:+.3f} ± {s['std']:.3f} (ahead in {sum(d > 0 for d in known)} of {len(known)})")
+        lines.append("| mean ± std | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -291,6 +301,8 @@ def render_block(report: dict) -> str:
                      f"{pm(b['wall_s'], 0)} | {pm(b['searches'], 1)} | {pm(b['buffer_hits'], 1)} | {pm(b['buffer_size_end'], 1)} |")
     lines += ["", "### Targets (rule: beyond the seed spread = difference of means > sum of the two seed std's)", "",
               *verdicts(agg, tags), "",
+              "The same comparisons on the full held-out set (not a target; most of its samples are easy for the "
+              "SFT policy already):", "", *verdicts(agg, tags, "held_out"), "",
               "Held-out hard reward of the final policy by seed (the runs of one seed train on the same "
               "mini-batches, so the differences are paired):", "", *per_seed_table(report, tags), "",
               f"### Search probe at the SFT policy ({probe['samples']} hard training samples)", "",

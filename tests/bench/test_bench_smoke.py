@@ -306,3 +306,8 @@ def test_per_seed_table_pairs_runs_by_seed():
     assert lines[0] == "| seed | grpo | qs_grpo | qs_grpo - grpo |"
     assert lines[2] == "| 0 | 0.700 | 0.750 | +0.050 |"
     assert lines[3] == "| 1 | 0.800 | - | - |"
+    # mean ± std row: grpo 0.75 ± sqrt(0.005); the one known paired difference, its std 0 (one value)
+    assert lines[4] == "| mean ± std | 0.750 ± 0.071 | 0.750 | +0.050 ± 0.000 (ahead in 1 of 1) |"
+    runs[3]["curve"] = [[4, 0.79, 1.0]]  # now both seeds paired: +0.05 and -0.01
+    last = experiment.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])[-1]
+    assert last == f"| mean ± std | 0.750 ± 0.071 | 0.770 ± 0.028 | +0.020 ± {math.sqrt(0.0018):.3f} (ahead in 1 of 2) |"
