@@ -33,6 +33,7 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -66,7 +67,7 @@ def parse_variant(text: str) -> dict:
     return {"tag": tag.strip(), "overrides": overrides}
 
 
-def run_specs(seeds: list[int], spec_threshold: float, low: float | None, variants: list[dict] = ()) -> list[dict]:
+def run_specs(seeds: list[int], spec_threshold: float, low: float | None, variants: Sequence[dict] = ()) -> list[dict]:
     """Per seed: grpo, qs_grpo at the SPEC delta_hq, qs_grpo at `low` (if any), then every variant;
     grpo first, since the verdicts compare every later tag with it."""
     extra = ([{"tag": f"qs_grpo d={low}", "overrides": {"buffer.hq_threshold": low}}] if low is not None else []) + list(variants)
@@ -473,9 +474,10 @@ def main(argv=None) -> None:
     work.mkdir(parents=True, exist_ok=True)
     built = toy_policy(args.preset, args.cache_dir)
     base = base_overrides(args)
-    job = load_config(overrides={**base, "out_dir": str(work / "prepare"), "name": "exp-prepare"})
+    scratch = {"out_dir": str(work / "prepare"), "name": "exp-prepare"}
+    job = load_config(overrides={**base, **scratch})
     for v in variants:  # an unknown or invalid override fails here, not after the probe
-        load_config(overrides={**base, **v["overrides"], "out_dir": str(work / "prepare"), "name": "exp-prepare"})
+        load_config(overrides={**base, **v["overrides"], **scratch})
     low = args.low_threshold if args.low_threshold > 0 else None
     own = [v["overrides"]["buffer.hq_threshold"] for v in variants if "buffer.hq_threshold" in v["overrides"]]
     thresholds = list(dict.fromkeys([job.hq_threshold] + ([low] if low is not None else []) + own))

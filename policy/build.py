@@ -136,7 +136,7 @@ def build_preset(preset: Preset, cache_dir: str | Path, force: bool = False, pro
         return hit
     root = Path(cache_dir) / preset.name
     log.info("building the toy policy %r into %s (once: later calls reuse it; the default preset takes "
-             "about 10 min on 2 CPUs)", preset.name, root)
+             "about 12 min on one CPU thread)", preset.name, root)
     tmp = root.with_name(f"{root.name}.building-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)

@@ -415,8 +415,9 @@ class RayLearner:
     """The learner methods the loop (and qsgrpo.checkpoint) use, over a `LearnerActor`.
 
     Large values stay in the object store: `ref_logprobs` returns an ObjectRef (once computed)
-    that `update` passes back to the actor (the old log-probs come from the update's first pass), and `export_weights` returns the ObjectRef
-    that `RayRollouts.push_weights` hands to every rollout actor; the driver fetches none of them.
+    that `update` passes back to the actor (the old log-probs come from the update's first pass),
+    and `export_weights` returns the ObjectRef that `RayRollouts.push_weights` hands to every
+    rollout actor; the driver fetches none of them.
     `version` is cached: it changes only in `update` and `load_state`. `policy` fetches a CPU copy
     of the model (for `qsgrpo.checkpoint`; `save_policy` writes on the learner's node instead).
     """
