@@ -16,8 +16,8 @@
    iterations and hard samples per iteration, all pinned to the policy and hard subset of step 1
    (policy.model_path, data.hard_split: no job rebuilds the policy). `--jobs` run at once.
 4. Greedy evaluation (policy.evaluate, as qsgrpo.run.evaluate_sets does it) of the SFT policy and of
-   every run's checkpoints (`--eval-every`) on the first `--eval-samples` held-out samples and
-   their hard subset (hard by the SFT policy's greedy results), with one engine.
+   every run's checkpoints (`--eval-every`) on the first `--eval-samples` held-out samples (the
+   test split, continued by the same generator past the built split's end) and their hard subset (hard by the SFT policy's greedy results), with one engine.
 5. The tables (mean ± sample std over seeds) and the reward curves (docs/results/reward_curves.png)
    are written into the generated block of `--doc` (docs/RESULTS.md); text outside the block stays.
 Everything the document cites comes from this command's own outputs (JSON under --work-dir).
@@ -113,18 +113,30 @@ def checkpoints(out_dir: str | Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def held_out_samples(data_dir: Path, n: int) -> list:
+    """The first n samples of the test split in `data_dir`; past the split's end, the generator's next
+    test-split samples (driving.scenes.generate_samples is indexed: sample i of (seed, split) is the same
+    however it is made, from a random stream of its own split), with the build's data seed."""
+    from driving.scenes import generate_samples
+
+    test = load_jsonl(data_dir / "test.jsonl")[:n]
+    if len(test) < n:
+        seed = json.loads((data_dir.parent / "manifest.json").read_text())["config"]["data_seed"]
+        test += generate_samples(n - len(test), seed, split="test", start=len(test))
+    return test
+
+
 def evaluate_runs(job, pinned: dict, runs: list[dict], eval_samples: int) -> dict:
     """Greedy evaluation (qsgrpo.run.evaluate_sets' functions) of the SFT policy and of every checkpoint
     of every run, with ONE engine whose weights are swapped per checkpoint. The held-out hard set is
     fixed by the SFT policy's results (SPEC 7 rule). Adds run["eval"] = {"before", "after"} and
     run["curve"] = [(step, held-out hard reward, held-out reward)]; returns the SFT evaluation."""
-    from driving.datasets import load_jsonl
     from learner.model import load_policy, state_dict_for_engine
     from policy.evaluate import evaluate_samples, is_hard, summarize
     from policy.tokenizer import load_tokenizer
     from qsgrpo.local import make_engine
 
-    held_out = load_jsonl(Path(pinned["data_dir"]) / "test.jsonl")[:eval_samples]
+    held_out = held_out_samples(Path(pinned["data_dir"]), eval_samples)
     tokenizer = load_tokenizer(pinned["model_dir"])
     engine = make_engine(job, pinned["model_dir"])
     try:
@@ -287,8 +299,9 @@ def render_block(report: dict) -> str:
              f"G = {cfg['job']['group']['g']}, K = {cfg['job']['search']['k']}, B = {cfg['job']['search']['b']}, "
              f"D = {cfg['job']['search']['d']}, max {cfg['job']['search']['max_tokens']} tokens per response, "
              f"lr {cfg['job']['optim']['lr']}, {cfg['job']['optim']['updates_per_iteration']} update(s) per iteration; "
-             f"seeds {cfg['seeds']}.{variant_note(report)} Greedy evaluation on the first {agg['held_out']['n']} held-out (test split) "
-             f"samples and their hard subset ({agg['held_out_hard']['n']} samples, hard by the SFT policy's greedy "
+             f"seeds {cfg['seeds']}.{variant_note(report)} Greedy evaluation on the first {agg['held_out']['n']} "
+             f"held-out samples (the test split's generator stream, continued past the built split where needed) "
+             f"and their hard subset ({agg['held_out_hard']['n']} samples, hard by the SFT policy's greedy "
              f"result). Cells: mean ± sample std over seeds (SFT is deterministic).", "",
              f"### Held-out hard set ({agg['held_out_hard']['n']} samples)", "", *eval_table(agg["held_out_hard"]), "",
              f"### Full held-out set ({agg['held_out']['n']} samples)", "", *eval_table(agg["held_out"]), "",
@@ -402,7 +415,8 @@ def parse_args(argv=None):
     parser.add_argument("--iterations", type=int, default=8)
     parser.add_argument("--samples-per-iteration", type=int, default=8)
     parser.add_argument("--max-hard", type=int, default=32, help="hard samples used for training (revisits feed the buffer)")
-    parser.add_argument("--eval-samples", type=int, default=100, help="held-out (test split) samples evaluated")
+    parser.add_argument("--eval-samples", type=int, default=100,
+                        help="held-out (test split) samples evaluated; past the built split, the generator's next ones")
     parser.add_argument("--eval-every", type=int, default=0, help="checkpoint (and evaluate) every N iterations; 0: at the end")
     parser.add_argument("--low-threshold", type=float, default=1.7, help="the lower delta_hq also run (<= 0: none)")
     parser.add_argument("--variant", action="append", default=[], metavar="TAG:KEY=VALUE[,KEY=VALUE]",

@@ -251,6 +251,21 @@ def test_probe_table_and_write_doc_keep_outside_text(tmp_path):
     assert plain.startswith("# Title\n\nprose\n") and plain.index(experiment.BEGIN) < plain.index("x\n")
 
 
+def test_held_out_samples_continue_the_test_split_past_its_end(tmp_path):
+    from driving.datasets import write_jsonl
+    from driving.scenes import generate_samples
+
+    data = tmp_path / "build" / "data"
+    data.mkdir(parents=True)
+    write_jsonl(data / "test.jsonl", generate_samples(3, 7, split="test"))
+    (tmp_path / "build" / "manifest.json").write_text(json.dumps({"config": {"data_seed": 7}}))
+    assert experiment.held_out_samples(data, 2) == generate_samples(2, 7, split="test")
+    longer = experiment.held_out_samples(data, 5)  # 3 from the file, then indices 3 and 4 of the same stream
+    assert longer == generate_samples(5, 7, split="test")
+    assert [s.sample_id for s in longer] == [f"test-7-{i:06d}" for i in range(5)]
+    assert not {s.sample_id for s in longer} & {s.sample_id for s in generate_samples(5, 7, split="train")}
+
+
 def test_eta_squared_by_hand():
     # one sample, two reasonings: answers [1, 3] and [5, 7]; overall mean 4
     # between = 2 * (2 - 4)^2 + 2 * (6 - 4)^2 = 16; within = 4 * 1 = 4; share 16 / 20
