@@ -17,7 +17,8 @@
    (policy.model_path, data.hard_split: no job rebuilds the policy). `--jobs` run at once.
 4. Greedy evaluation (policy.evaluate, as qsgrpo.run.evaluate_sets does it) of the SFT policy and of
    every run's checkpoints (`--eval-every`) on the first `--eval-samples` held-out samples (the
-   test split, continued by the same generator past the built split's end) and their hard subset (hard by the SFT policy's greedy results), with one engine.
+   test split, continued by the same generator past the built split's end) and their hard subset
+   (hard by the SFT policy's greedy results), with one engine.
 5. The tables (mean ± sample std over seeds) and the reward curves (docs/results/reward_curves.png)
    are written into the generated block of `--doc` (docs/RESULTS.md); text outside the block stays.
 Everything the document cites comes from this command's own outputs (JSON under --work-dir).
@@ -113,16 +114,15 @@ def checkpoints(out_dir: str | Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-def held_out_samples(data_dir: Path, n: int) -> list:
+def held_out_samples(data_dir: Path, n: int, data_seed: int) -> list:
     """The first n samples of the test split in `data_dir`; past the split's end, the generator's next
-    test-split samples (driving.scenes.generate_samples is indexed: sample i of (seed, split) is the same
-    however it is made, from a random stream of its own split), with the build's data seed."""
+    test-split samples of the build's `data_seed` (driving.scenes.generate_samples is indexed: sample i
+    of (seed, split) is the same however it is made, from a random stream of its own split)."""
     from driving.scenes import generate_samples
 
     test = load_jsonl(data_dir / "test.jsonl")[:n]
     if len(test) < n:
-        seed = json.loads((data_dir.parent / "manifest.json").read_text())["config"]["data_seed"]
-        test += generate_samples(n - len(test), seed, split="test", start=len(test))
+        test += generate_samples(n - len(test), data_seed, split="test", start=len(test))
     return test
 
 
@@ -132,11 +132,12 @@ def evaluate_runs(job, pinned: dict, runs: list[dict], eval_samples: int) -> dic
     fixed by the SFT policy's results (SPEC 7 rule). Adds run["eval"] = {"before", "after"} and
     run["curve"] = [(step, held-out hard reward, held-out reward)]; returns the SFT evaluation."""
     from learner.model import load_policy, state_dict_for_engine
+    from policy.build import PRESETS
     from policy.evaluate import evaluate_samples, is_hard, summarize
     from policy.tokenizer import load_tokenizer
     from qsgrpo.local import make_engine
 
-    held_out = held_out_samples(Path(pinned["data_dir"]), eval_samples)
+    held_out = held_out_samples(Path(pinned["data_dir"]), eval_samples, PRESETS[job.policy.preset].data_seed)
     tokenizer = load_tokenizer(pinned["model_dir"])
     engine = make_engine(job, pinned["model_dir"])
     try:

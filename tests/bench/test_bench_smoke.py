@@ -255,12 +255,11 @@ def test_held_out_samples_continue_the_test_split_past_its_end(tmp_path):
     from driving.datasets import write_jsonl
     from driving.scenes import generate_samples
 
-    data = tmp_path / "build" / "data"
-    data.mkdir(parents=True)
+    data = tmp_path / "data"
+    data.mkdir()
     write_jsonl(data / "test.jsonl", generate_samples(3, 7, split="test"))
-    (tmp_path / "build" / "manifest.json").write_text(json.dumps({"config": {"data_seed": 7}}))
-    assert experiment.held_out_samples(data, 2) == generate_samples(2, 7, split="test")
-    longer = experiment.held_out_samples(data, 5)  # 3 from the file, then indices 3 and 4 of the same stream
+    assert experiment.held_out_samples(data, 2, 7) == generate_samples(2, 7, split="test")
+    longer = experiment.held_out_samples(data, 5, 7)  # 3 from the file, then indices 3 and 4 of the same stream
     assert longer == generate_samples(5, 7, split="test")
     assert [s.sample_id for s in longer] == [f"test-7-{i:06d}" for i in range(5)]
     assert not {s.sample_id for s in longer} & {s.sample_id for s in generate_samples(5, 7, split="train")}
