@@ -239,12 +239,12 @@ def plot_curves(runs: list[dict], path: Path) -> None:
 
 
 def verdicts(agg: dict, tags: list[str], split: str = "held_out_hard") -> list[str]:
-    hard, label = agg[split], {"held_out_hard": "held-out hard", "held_out": "full held-out"}[split]
+    table, label = agg[split], {"held_out_hard": "held-out hard", "held_out": "full held-out"}[split]
     grpo, qs = tags[0], tags[1:]
     pairs = [(q, grpo) for q in qs] + [(t, "SFT") for t in tags]
     lines = []
     for a, b in pairs:
-        x, y = hard[a]["reward_mean"], hard[b]["reward_mean"]
+        x, y = table[a]["reward_mean"], table[b]["reward_mean"]
         diff = None if x["mean"] is None or y["mean"] is None else x["mean"] - y["mean"]
         lines.append(f"- {a} vs {b}, {label} reward: {x['mean']:.3f} vs {y['mean']:.3f} "
                      f"(difference {diff:+.3f}, seed std {x['std']:.3f} / {y['std']:.3f}) — "
