@@ -15,9 +15,8 @@ Why the last holds (measured, and what it depends on): the rollout path sets no 
 process's global torch generator; the one-process job runs its engine in-process, and the learner
 checkpoint saves and restores exactly that generator's state (`Learner.state()["rng"]`), after
 the resumed driver's fresh engine has reseeded it. The resumed run therefore draws the same
-random stream as the uninterrupted one. It would not hold with engines in other processes (Ray
-rollout actors: their generators are not checkpointed) unless requests carried seeds derived from
-(seed, step, sample, request).
+random stream as the uninterrupted one. Engines in other processes (Ray rollout actors) keep no
+checkpointed generator; they reseed theirs per shard instead (services.ray_backend.shard_seed).
 """
 from __future__ import annotations
 

@@ -11,10 +11,11 @@ i.e. a third, named buffer actor. The tests share that one pool and run in file 
 test that uses it needs the actors' engines fresh (it asserts so).
 
 What holds for this engine, measured: requests carry no seed, so vLLM samples from the engine
-process's torch generator, seeded with `job.seed` at start-up. A fresh engine with the same seed
-gives identical outputs for the same call sequence in any process; a different sharding gives
-different (equally valid) samples. Hence the comparison with the local worker is made per shard (a
-fresh local engine per shard), not for the whole batch through one engine: the same tokens, texts,
+process's generators, which every actor seeds per shard (`shard_seed`: job seed, version, the
+shard's sample ids) before it rolls out. The same seeds give identical outputs in any process; a
+different sharding gives different (equally valid) samples. Hence the comparison with the local
+worker is made per shard (a fresh local engine per shard, seeded as the actor seeds it), not for
+the whole batch through one engine: the same tokens, texts,
 rewards, branches and group members exactly, and log-probs equal to fp32 rounding (measured: at
 most 4.8e-7 apart between an actor and the test process).
 """
@@ -34,7 +35,8 @@ from buffer.memory import MemoryBuffer
 from driving.rewards import HQ_THRESHOLD, get_reward
 from qsgrpo.config import JobConfig
 from tests.killers import KillWhenBusy
-from services.ray_backend import RayLearner, RayRollouts, actor_side_buffer, buffer_options, shard_bounds, shared_buffer
+from services.ray_backend import (RayLearner, RayRollouts, actor_side_buffer, buffer_options, shard_bounds, shard_seed,
+                                  shared_buffer)
 from services.wire import from_wire
 
 REPO = Path(__file__).resolve().parents[2]
@@ -117,10 +119,12 @@ def max_logprob_gap(groups, others) -> float:
 
 
 def local_groups(job, policy_dir, tokenizer, shard):
-    """A one-process RolloutWorker over a fresh engine (same seed as an actor's) on one shard."""
+    """A one-process RolloutWorker over a fresh engine on one shard, seeded as an actor seeds it."""
     from qsgrpo.local import make_engine
+    from qsgrpo.run import seed_everything
 
     engine = make_engine(job, policy_dir)
+    seed_everything(shard_seed(job.seed, 0, [s.sample_id for s in shard]))
     try:
         worker = RolloutWorker(engine, MemoryBuffer(job.name, HQ_THRESHOLD[job.benchmark]), tokenizer, job)
         return worker.rollout(shard, 0)[0], engine.stats().generated_tokens
@@ -278,6 +282,23 @@ def test_dead_actors_are_restarted_and_their_shards_retried(rollouts, samples):
     assert new_pids[0] != pids[0] and new_pids[1] != pids[1]
     assert rollouts.actor_ids[0] != ids[0] and rollouts.actor_ids[1] == ids[1]  # re-created vs restarted
     assert ray.get(ray.get_actor("raytest-rollout-0").ready.remote())["actor_id"] == rollouts.actor_ids[0]
+
+
+def test_a_shard_draws_the_same_whatever_its_actor_went_through(rollouts, samples):
+    # Seeded per shard (shard_seed): the same shards at the same version, once more on used actors
+    # and once with actor 1 re-created (a fresh engine), draw exactly what they drew the first time;
+    # unseeded, each call would continue its actor's random stream. Same buffer state each time.
+    assert shard_seed(7, 2, ["a", "b"]) == shard_seed(7, 2, ["a", "b"]) != shard_seed(7, 3, ["a", "b"])
+    draws = []
+    for kill in (False, False, True):
+        if kill:
+            ray.kill(rollouts.actors[1])
+        rollouts.buffer.clear()
+        groups, stats = rollouts.rollout(samples, 2)
+        assert stats["actor_retries"] == int(kill)
+        draws.append(signature(groups))
+    assert draws[0] == draws[1] == draws[2]
+    assert len({m[1] for g in draws[0] for m in g[4]}) > 1  # the texts differ: sampled, not greedy
 
 
 def test_the_loop_runs_unchanged_over_ray_actors(rollouts, local_ray, job, policy_dir, tokenizer, samples):
