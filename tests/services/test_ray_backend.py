@@ -15,9 +15,9 @@ process's generators, which every actor seeds per shard (`shard_seed`: job seed,
 shard's sample ids) before it rolls out. The same seeds give identical outputs in any process; a
 different sharding gives different (equally valid) samples. Hence the comparison with the local
 worker is made per shard (a fresh local engine per shard, seeded as the actor seeds it), not for
-the whole batch through one engine: the same tokens, texts,
-rewards, branches and group members exactly, and log-probs equal to fp32 rounding (measured: at
-most 4.8e-7 apart between an actor and the test process).
+the whole batch through one engine: the same tokens, texts, rewards, branches and group members
+exactly, and log-probs equal to fp32 rounding (measured: at most 4.8e-7 apart between an actor and
+the test process).
 """
 from __future__ import annotations
 
