@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 from actor.engine import Completion, RolloutEngine, SampleRequest
-from actor.tree import PRIORS, Node, ReasoningTree
+from actor.tree import EXPANSIONS, PRIORS, Node, ReasoningTree
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,12 +45,15 @@ class SearchConfig:
     top_p: float = 1.0
     max_tokens: int = 256  # whole-response budget
     prior: str = "geometric"  # or "sequence"
+    expansion: str = "first_unit"  # SPEC 3; "every_unit" is the opt-in chain rule (actor.tree)
 
     def __post_init__(self):
         if min(self.k, self.b, self.g, self.max_tokens) < 1 or self.d < 0:
             raise ValueError("k, b, g, max_tokens must be >= 1 and d >= 0")
         if self.prior not in PRIORS:
             raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")
+        if self.expansion not in EXPANSIONS:
+            raise ValueError(f"expansion must be one of {EXPANSIONS}, got {self.expansion!r}")
 
 
 @dataclass(frozen=True)
@@ -125,7 +128,8 @@ class _Search:
 
     def __init__(self, task: SearchTask, config: SearchConfig):
         self.task, self.config = task, config
-        self.tree = ReasoningTree(task.prompt_ids, config.close_step_id, config.d, config.c_puct, config.prior)
+        self.tree = ReasoningTree(task.prompt_ids, config.close_step_id, config.d, config.c_puct, config.prior,
+                                  config.expansion)
         self.omega_mcts: list[Response] = []
         self.omega_root: list[Response] = []
         self.stats = SearchStats()

@@ -26,6 +26,15 @@ Settled points (SPEC 3 leaves them open):
   non-empty ``<think_step>...</think_step>`` with no other format tag inside; otherwise the suffix
   adds no edge (it is still a scored response). Edges merge by exact unit text; the first
   completion's token ids and log-probs define the child.
+
+Expansion rule (`expansion`): "first_unit" is SPEC 3's, above. "every_unit" is NOT SPEC 3 (an
+opt-in measured for issue 6 item 3, docs/RESULTS.md): every complete unit of a suffix, up to depth
+D, becomes a node, as a chain below the sampled node (each unit split off what the previous one
+left, by the rules above; merging by exact text as before). The chain's inner nodes count as
+expanded (selection passes through them without sampling them); only its deepest node stays open,
+so selection can descend along a good response's own reasoning and sample new meta-actions and
+answers under it. `expand` then returns each suffix's deepest edge, and backpropagation adds the
+reward along the whole path root -> deepest edge.
 """
 from __future__ import annotations
 
@@ -36,6 +45,7 @@ from typing import Protocol, Sequence
 from driving.response import FORMAT_TAGS, STEP_CLOSE, STEP_OPEN
 
 PRIORS = ("geometric", "sequence")
+EXPANSIONS = ("first_unit", "every_unit")  # SPEC 3's rule; the opt-in chain rule (module docstring)
 
 
 class Suffix(Protocol):
@@ -116,13 +126,36 @@ def split_first_unit(suffix: Suffix, close_step_id: int) -> Unit | None:
     return Unit(tuple(ids[:end]), tuple(float(x) for x in suffix.logprobs[:end]), text)
 
 
+@dataclass(frozen=True)
+class _Rest:
+    """What is left of a suffix after its leading units (a `Suffix`)."""
+
+    token_ids: tuple[int, ...]
+    text: str
+    logprobs: tuple[float, ...]
+
+
+def split_units(suffix: Suffix, close_step_id: int, limit: int) -> list[Unit]:
+    """The leading complete units of `suffix`, at most `limit`: `split_first_unit` applied to what
+    each previous unit left, until it finds none."""
+    units: list[Unit] = []
+    rest = _Rest(tuple(suffix.token_ids), suffix.text, tuple(suffix.logprobs))
+    while len(units) < limit and (unit := split_first_unit(rest, close_step_id)) is not None:
+        units.append(unit)
+        k = len(unit.token_ids)
+        rest = _Rest(rest.token_ids[k:], rest.text[len(unit.text):], rest.logprobs[k:])
+    return units
+
+
 class ReasoningTree:
     """One sample's search tree: statistics, priors, PUCT selection, expansion, backpropagation."""
 
     def __init__(self, prompt_ids: Sequence[int], close_step_id: int, max_depth: int = 5,
-                 c_puct: float = 1.5, prior: str = "geometric"):
+                 c_puct: float = 1.5, prior: str = "geometric", expansion: str = "first_unit"):
         if prior not in PRIORS:
             raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+        if expansion not in EXPANSIONS:
+            raise ValueError(f"expansion must be one of {EXPANSIONS}, got {expansion!r}")
         if max_depth < 0:
             raise ValueError(f"max_depth must be >= 0, got {max_depth}")
         self.root = Node(depth=0, prefix_ids=tuple(prompt_ids))
@@ -130,6 +163,7 @@ class ReasoningTree:
         self.max_depth = max_depth
         self.c_puct = c_puct
         self.prior = prior
+        self.expansion = expansion
         self._nodes = 1
 
     @property
@@ -190,13 +224,25 @@ class ReasoningTree:
 
         None means the suffix went straight to the terminal output (or the node is at depth D):
         the response is still kept and scored by the caller, and backpropagated along the path.
+        With expansion "every_unit" the edge returned is the deepest of the suffix's chain.
         """
         if node.expanded:
             raise ValueError("node was already expanded; select() returns only unexpanded nodes")
         node.expanded = True
         if node.depth >= self.max_depth:
             return [None] * len(suffixes)
-        return [self._edge_for(node, split_first_unit(s, self.close_step_id)) for s in suffixes]
+        if self.expansion == "first_unit":
+            return [self._edge_for(node, split_first_unit(s, self.close_step_id)) for s in suffixes]
+        return [self._chain(node, s) for s in suffixes]
+
+    def _chain(self, node: Node, suffix: Suffix) -> Edge | None:
+        """Every unit of `suffix` as a chain of edges below `node`; the deepest edge, or None."""
+        edge = None
+        for unit in split_units(suffix, self.close_step_id, self.max_depth - node.depth):
+            if edge is not None:
+                edge.child.expanded = True  # inside the chain: selection passes through it
+            edge = self._edge_for(node if edge is None else edge.child, unit)
+        return edge
 
     def _edge_for(self, node: Node, unit: Unit | None) -> Edge | None:
         if unit is None:
@@ -214,10 +260,14 @@ class ReasoningTree:
         return edge
 
     def backpropagate(self, node: Node, edge: Edge | None, reward: float) -> None:
-        """Add `reward`, undiscounted, to every edge root -> node (-> edge): N += 1, W += r."""
-        path = self.path(node) + ([edge] if edge is not None else [])
-        if edge is not None and edge.parent is not node:
-            raise ValueError("edge does not leave node")
+        """Add `reward`, undiscounted, to every edge root -> node (-> edge): N += 1, W += r.
+        `edge` is what `expand` returned for the response: it leaves `node` ("first_unit"), or it
+        ends a chain that starts at `node` ("every_unit"), whose edges all get the reward too."""
+        path = self.path(edge.child if edge is not None else node)
+        if edge is not None:
+            starts = [edge] if self.expansion == "first_unit" else path
+            if not any(e.parent is node for e in starts):
+                raise ValueError("edge does not leave node")
         for e in path:
             e.n += 1
             e.w += float(reward)

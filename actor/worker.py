@@ -45,7 +45,7 @@ class RolloutWorker:
         self.search_config = SearchConfig(
             close_step_id=tokenizer.convert_tokens_to_ids(STEP_CLOSE), k=s.k, b=s.b, d=s.d, c_puct=s.c_puct,
             g=job.group.g, hq_threshold=job.hq_threshold, temperature=s.temperature,
-            top_p=s.top_p, max_tokens=s.max_tokens, prior=s.prior)
+            top_p=s.top_p, max_tokens=s.max_tokens, prior=s.prior, expansion=s.expansion)
         self.group_config = GroupConfig(search=self.search_config, rollouts=job.group.g,
                                         topup_rounds=job.group.topup_rounds)
 

@@ -10,8 +10,8 @@ At one policy (the SFT policy in bench/experiment.py) and on a set of hard sampl
   - `reasoning_variance`: how much of the reward's variance the reasoning explains — answers
     resampled after fixed full reasonings, between- vs within-reasoning sums of squares. A search
     over reasoning steps can only beat direct sampling if this share is large.
-The variant "prototype: every unit a node" is NOT SPEC 3: `chain_tree_class` inserts every complete
-unit of a suffix as a node (SPEC 3 adds only the first), measured here to inform a proposed change.
+The variant "every unit a node" is NOT SPEC 3: the opt-in `search.expansion = "every_unit"`
+(actor/tree.py) inserts every complete unit of a suffix as a node (SPEC 3 adds only the first).
 """
 from __future__ import annotations
 
@@ -24,78 +24,8 @@ VARIANTS = {  # search settings tried at the SFT policy (issue 6 item 3); "spec"
     "sequence prior": {"prior": "sequence"},
     "narrow and deep (K=12, B=4)": {"k": 12, "b": 4},
     "exploit (c_puct=0.25)": {"c_puct": 0.25},
-    "prototype: every unit a node (K=6, B=8)": {"chain": True},
+    "every unit a node (K=6, B=8; not SPEC 3)": {"expansion": "every_unit"},
 }
-
-
-# ------------------------------------------- prototype of a tree change (not SPEC 3; for item 3)
-def chain_tree_class():
-    """A ReasoningTree in which EVERY complete unit of a sampled suffix becomes a node (SPEC 3 adds
-    only the first). The nodes inside a chain count as expanded (selection passes through them);
-    only its deepest node (the response's whole reasoning) stays open, so selection descends along
-    the best responses' own reasoning and samples new meta-actions and answers conditioned on it.
-    A prototype measured by the probe only."""
-    from actor.tree import ReasoningTree, split_first_unit
-
-    class _Rest:
-        def __init__(self, ids, text, logprobs):
-            self.token_ids, self.text, self.logprobs = ids, text, logprobs
-
-    class ChainTree(ReasoningTree):
-        def expand(self, node, suffixes):
-            if node.expanded:
-                raise ValueError("node was already expanded")
-            node.expanded = True
-            return [self._chain(node, s) for s in suffixes]
-
-        def _chain(self, node, suffix) -> list:
-            rest, chain = _Rest(list(suffix.token_ids), suffix.text, list(suffix.logprobs)), []
-            while node.depth < self.max_depth:
-                unit = split_first_unit(rest, self.close_step_id)
-                if unit is None:
-                    break
-                if chain:
-                    node.expanded = True  # inside the chain: selection passes through it
-                chain.append(self._edge_for(node, unit))
-                node = chain[-1].child
-                k = len(unit.token_ids)
-                rest = _Rest(rest.token_ids[k:], rest.text[len(unit.text):], rest.logprobs[k:])
-            return chain
-
-    return ChainTree
-
-
-def search_chain(engine, tasks, config) -> list:
-    """`actor.search.search_many` with the prototype tree: K rounds, one batched engine call each;
-    each response is backed up along the selected path AND its whole chain of new units."""
-    from actor.engine import SampleRequest
-    from actor.search import SearchResult, SearchStats, best_response, make_response
-
-    tree_class = chain_tree_class()
-    states = [(t, tree_class(t.prompt_ids, config.close_step_id, config.d, config.c_puct, config.prior), [], SearchStats())
-              for t in tasks]
-    for _ in range(config.k):
-        picked = [(s, node) for s in states if (node := s[1].select()) is not None]
-        if not picked:
-            break
-        outputs = engine.sample([SampleRequest(node.prefix_ids, n=config.b, temperature=config.temperature,
-                                               top_p=config.top_p, max_tokens=max(1, config.max_tokens - len(node.unit_ids)))
-                                 for _, node in picked])
-        for ((task, tree, omega, stats), node), completions in zip(picked, outputs):
-            for completion, chain in zip(completions, tree.expand(node, completions)):
-                response = make_response(node.unit_ids, node.unit_logprobs, node.unit_text, completion,
-                                         task.score(node.unit_text + completion.text), node.depth)
-                omega.append(response)
-                for edge in tree.path(node) + chain:
-                    edge.n, edge.w = edge.n + 1, edge.w + response.reward
-                stats.generated_tokens += len(completion.token_ids)
-            stats.simulations += 1
-    results = []
-    for task, tree, omega, stats in states:
-        stats.nodes = tree.num_nodes
-        results.append(SearchResult(task.sample_id, best_response(omega), omega,
-                                    [r for r in omega if r.depth == 0], stats, tree))
-    return results
 
 
 # ----------------------------------------------------------------------------- the search probe
@@ -224,10 +154,8 @@ def search_probe(engine, tokenizer, samples, job, thresholds: list[float]) -> di
                          "best": max(r for _, r in p[: base.g])} for p in pool], thresholds)]
     variants, short = [], 0
     for name, change in VARIANTS.items():
-        change = dict(change)
-        driver = search_chain if change.pop("chain", False) else search_many
         config = replace(base, **change)
-        results = driver(engine, tasks, config)
+        results = search_many(engine, tasks, config)
         searched = [{"tokens": r.stats.generated_tokens, "responses": len(r.omega_mcts), "best": r.best.reward}
                     for r in results]
         direct = []
@@ -235,7 +163,7 @@ def search_probe(engine, tokenizer, samples, job, thresholds: list[float]) -> di
             n = equal_token_prefix([t for t, _ in p], s["tokens"])
             short += n == len(p) and sum(t for t, _ in p) < s["tokens"]
             direct.append({"tokens": sum(t for t, _ in p[:n]), "responses": n, "best": max(r for _, r in p[:n])})
-        variants.append({"variant": name, "config": {k: getattr(config, k) for k in ("k", "b", "d", "c_puct", "prior")},
+        variants.append({"variant": name, "config": {k: getattr(config, k) for k in ("k", "b", "d", "c_puct", "prior", "expansion")},
                          "paired": paired([s["best"] for s in searched], [d["best"] for d in direct]),
                          "search": method_row(f"search: {name}", searched, thresholds),
                          "direct_equal_tokens": method_row(f"direct, equal tokens to {name}", direct, thresholds),

@@ -41,6 +41,9 @@ class SearchConfig(_Section):
     d: int = Field(5, ge=1, le=16, description="Maximum depth in reasoning units (D).")
     c_puct: float = Field(1.5, ge=0, le=100, description="PUCT exploration coefficient.")
     prior: Literal["geometric", "sequence"] = Field("geometric", description="Edge prior: geometric-mean or sequence probability.")
+    expansion: Literal["first_unit", "every_unit"] = Field(
+        "first_unit", description="Tree growth: first_unit adds a suffix's first unit as a child (SPEC 3); every_unit "
+                                  "(not SPEC 3, opt-in) adds all its units as a chain (actor/tree.py).")
     temperature: float = Field(1.0, gt=0, le=5, description="Sampling temperature of rollouts.")
     top_p: float = Field(1.0, gt=0, le=1, description="Nucleus sampling of rollouts.")
     max_tokens: int = Field(320, ge=8, le=4096, description="Maximum generated tokens per suffix.")

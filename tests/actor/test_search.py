@@ -121,10 +121,46 @@ def test_many_samples_share_one_engine_call_per_round():
     assert (z.stats.simulations, z.stats.early_stopped, z.best.reward) == (1, True, 2.0)
 
 
+def test_every_unit_search_samples_under_the_chain_of_a_good_response():
+    # Expansion "every_unit" (opt-in, not SPEC 3): the root's A-C-terminal response adds A and C as
+    # a chain, so A's node is passed through and simulation 3 (which picks A, as in the SPEC run
+    # above) continues the prefix P+A+C instead of P+A; that response's units and log-probs lead it.
+    script = {**scenario(), P + tuple(A) + tuple(C): [s(terminal(58))] * 4}
+    engine = ScriptedEngine(script)
+    (res,) = search_many(engine, [task()], config(expansion="every_unit"))
+    assert [[r.prefix_ids for r in call] for call in engine.sample_calls] == [
+        [P], [P + tuple(B)], [P + tuple(A) + tuple(C)]]
+    assert [r.max_tokens for r in engine.sample_calls[2]] == [64 - 4 - 3]
+    ea, eb = res.tree.root.edges
+    (ec,) = ea.child.edges
+    assert (ea.n, ea.w) == (6, pytest.approx(1.0 + 0.4 + 4 * 0.5)) and (ec.n, ec.w) == (5, pytest.approx(0.4 + 4 * 0.5))
+    assert (eb.n, eb.w) == (5, pytest.approx(1.6)) and len(eb.child.edges) == 2
+    deep = res.omega_mcts[-1]
+    assert deep.depth == 2 and deep.token_ids == tuple(A) + tuple(C) + tuple(terminal(58)) and deep.reward == 0.5
+    assert res.stats.nodes == 6 and res.stats.simulations == 3
+
+
 def test_config_validation():
     with pytest.raises(ValueError):
         config(prior="uniform")
     with pytest.raises(ValueError):
+        config(expansion="chain")
+    with pytest.raises(ValueError):
         config(b=0)
     with pytest.raises(TypeError):
         SearchConfig()  # close_step_id is required
+
+
+def test_the_jobs_search_settings_reach_the_workers_search(tiny_tokenizer):
+    from actor.worker import RolloutWorker
+    from qsgrpo.config import JobConfig
+
+    job = JobConfig.model_validate({"search": {"k": 3, "b": 5, "d": 4, "c_puct": 0.5, "prior": "sequence",
+                                               "expansion": "every_unit", "temperature": 0.7, "top_p": 0.9,
+                                               "max_tokens": 100},
+                                    "group": {"g": 6}, "buffer": {"hq_threshold": 1.6}})
+    c = RolloutWorker(None, None, tiny_tokenizer, job).search_config
+    assert (c.k, c.b, c.d, c.c_puct, c.prior, c.expansion, c.temperature, c.top_p, c.max_tokens, c.g, c.hq_threshold) == (
+        3, 5, 4, 0.5, "sequence", "every_unit", 0.7, 0.9, 100, 6, 1.6)
+    assert c.close_step_id == tiny_tokenizer.convert_tokens_to_ids("</think_step>")
+    assert JobConfig().search.expansion == "first_unit"  # SPEC 3 unless a job opts in

@@ -4,7 +4,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from actor.tree import ReasoningTree, split_first_unit
+from actor.tree import ReasoningTree, split_first_unit, split_units
 from scripted_engine import CLOSE, META_OPEN, OPEN, decode, s, terminal, unit
 
 P = (100, 101)
@@ -162,3 +162,50 @@ def test_root_with_only_terminal_suffixes_is_exhausted():
     expand_root(t, [comp(terminal(50)), comp(terminal(51))], [1.0, 2.0])
     assert t.root.edges == [] and t.root.visits == 0
     assert t.exhausted and t.select() is None
+
+
+# ------------------------------------------- expansion "every_unit" (opt-in, not SPEC 3: actor.tree)
+def test_split_units_splits_each_unit_off_what_the_previous_left():
+    c = comp(A, C, B, terminal(50), lp=[-0.1, -0.2, -0.3, -0.4] + [-0.5] * 3 + [-0.6] * 3 + [-1.0] * 7)
+    units = split_units(c, CLOSE, limit=5)
+    assert [u.token_ids for u in units] == [tuple(A), tuple(C), tuple(B)]
+    assert [u.text for u in units] == [A_TEXT, "<think_step>x14 </think_step>", "<think_step>x13 </think_step>"]
+    assert units[0].logprobs == (-0.1, -0.2, -0.3, -0.4) and units[2].logprobs == (-0.6,) * 3
+    assert split_units(c, CLOSE, limit=2) == units[:2] and split_units(comp(terminal(50)), CLOSE, limit=5) == []
+
+
+def test_every_unit_grows_chains_and_leaves_only_their_deepest_node_open():
+    t = tree(expansion="every_unit")
+    c0, c1, c2 = comp(A, C, terminal(50)), comp(A, terminal(51)), comp(B, terminal(52))
+    e_c, e_a, e_b = expand_root(t, [c0, c1, c2], [2.0, 1.0, 0.1])
+    ea, eb = t.root.edges
+    assert (e_a, e_b) == (ea, eb) and ea.child.edges == [e_c] and t.num_nodes == 4
+    assert e_c.child.prefix_ids == P + tuple(A) + tuple(C) and e_c.child.depth == 2
+    assert e_c.child.unit_text == A_TEXT + "<think_step>x14 </think_step>"
+    # each reward goes along the whole chain: A got 2.0 (via C) and 1.0, C only 2.0
+    assert (ea.n, ea.w) == (2, 3.0) and (e_c.n, e_c.w) == (1, 2.0) and (eb.n, eb.w) == (1, 0.1)
+    assert ea.child.expanded and not e_c.child.expanded and not eb.child.expanded
+    # root: A = 1.5 + 1.5 * 0.5 * sqrt(3) / 3 beats B = 0.1 + 1.5 * 0.5 * sqrt(3) / 2; A's node is
+    # passed through (never sampled itself): selection lands on the chain's open end
+    assert t.puct_scores(t.root) == pytest.approx([1.5 + 0.75 * math.sqrt(3) / 3, 0.1 + 0.75 * math.sqrt(3) / 2])
+    node = t.select()
+    assert node is e_c.child
+    (e_d,) = t.expand(node, [comp(unit(15), terminal(53))])
+    t.backpropagate(node, e_d, 3.0)
+    assert t.path(e_d.child) == [ea, e_c, e_d] and (ea.n, e_c.n, e_d.n) == (3, 2, 1) and ea.w == 6.0
+    with pytest.raises(ValueError):
+        t.backpropagate(eb.child, e_c, 1.0)  # that chain does not start at B's node
+
+
+def test_every_unit_chains_stop_at_the_depth_limit():
+    t = tree(expansion="every_unit", max_depth=2)
+    (deepest,) = expand_root(t, [comp(A, C, B, terminal(50))], [1.0])
+    assert deepest.child.depth == 2 and deepest.child.edges == [] and t.num_nodes == 3
+    assert t.select() is deepest.child
+    assert t.expand(deepest.child, [comp(B, terminal(51))]) == [None]
+    assert t.exhausted and t.select() is None
+
+
+def test_unknown_expansion_is_refused():
+    with pytest.raises(ValueError, match="expansion"):
+        tree(expansion="all")

@@ -274,24 +274,6 @@ def test_eta_squared_by_hand():
     assert search_probe.eta_squared([[[1.0, 1.0]]]) is None  # one reasoning: nothing to compare
 
 
-def test_chain_tree_inserts_every_unit_and_opens_only_the_deepest():
-    from dataclasses import dataclass
-
-    @dataclass
-    class Suffix:
-        token_ids: list
-        text: str
-        logprobs: list
-
-    tree = search_probe.chain_tree_class()((1, 2), close_step_id=9, max_depth=5)
-    suffix = Suffix([3, 9, 4, 9, 5], "<think_step>a</think_step><think_step>b</think_step><answer>x</answer>", [-1.0] * 5)
-    (chain,) = tree.expand(tree.root, [suffix])
-    assert [e.unit.text for e in chain] == ["<think_step>a</think_step>", "<think_step>b</think_step>"]
-    assert tree.num_nodes == 3 and chain[0].child.expanded and not chain[1].child.expanded
-    node = tree.select()  # descends through the chain to the response's whole reasoning
-    assert node is chain[1].child and node.prefix_ids == (1, 2, 3, 9, 4, 9)
-
-
 def test_paired_differences_by_hand():
     p = search_probe.paired([1.0, 2.0, 3.0], [0.5, 2.0, 3.5])  # diffs 0.5, 0, -0.5
     assert p["diff_mean"] == 0.0 and p["wins"] == 1 and p["ties"] == 1 and p["losses"] == 1
