@@ -22,7 +22,6 @@ import pytest
 from tests.killers import KillWhenBusy
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
-REPO = Path(__file__).resolve().parents[2]
 
 
 class Recording:
@@ -49,17 +48,6 @@ class Recording:
 
     def generated_tokens(self):
         return self.inner.generated_tokens()
-
-
-@pytest.fixture(scope="module")
-def local_ray():
-    import ray
-
-    env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, namespace="qsgrpo-actor-death",
-             runtime_env={"env_vars": env})
-    yield
-    ray.shutdown()
 
 
 def test_whole_loop_survives_a_rollout_actor_death(local_ray, toy_cache, tmp_path, figures):

@@ -304,23 +304,38 @@ def test_a_shard_draws_the_same_whatever_its_actor_went_through(rollouts, sample
 def test_the_loop_runs_unchanged_over_ray_actors(rollouts, local_ray, job, policy_dir, tokenizer, samples):
     import json
 
+    from driving.teacher import teacher_response
+    from policy.prompting import encode_response
     from qsgrpo.checkpoint import latest_checkpoint
     from qsgrpo.loop import train
 
-    learner = RayLearner(job, policy_dir)
+    # This random policy's own responses all score 0 (every advantage 0: an update would leave the
+    # weights as they are), so the buffer gets the teacher's responses, tau* of the cache branch,
+    # and the lr is raised: the update moves the weights, and "the actors sample with the learner's
+    # new weights" is checked against weights that differ from the old ones.
+    trained = job.model_copy(update={"optim": job.optim.model_copy(update={"lr": 1e-3})})
+    learner = RayLearner(trained, policy_dir)
     rollouts.push_weights(learner.export_weights(), learner.version)  # engines back on pi_0, by reference
     assert rollouts.versions() == [0, 0]
     rollouts.buffer.clear()
-    result = train(job, rollouts, learner, samples, tokenizer)
+    reward = get_reward(job.reward_name)
+    for s in samples:
+        text = teacher_response(s)
+        rollouts.buffer.offer(BufferEntry(s.sample_id, text, encode_response(tokenizer, text), reward(text, s), 0,
+                                          time.time()))
+    assert len(rollouts.buffer) > 0
+    result = train(trained, rollouts, learner, samples, tokenizer)
     assert result == {"state": "succeeded", "step": 1}
     assert learner.version == 1 and rollouts.versions() == [1, 1]
     weights = from_wire(ray.get(learner.export_weights()))
     groups, _ = rollouts.rollout(samples[:2], 1)  # the actors sample with the learner's new weights
     engine_logprobs = [lp for g in groups for m in g.members for lp in m.logprobs]
-    learner_logprobs = [lp for row in teacher_forced(policy_dir, weights, groups) for lp in row]
-    assert max(abs(a - b) for a, b in zip(engine_logprobs, learner_logprobs)) < 1e-4
+    new = [lp for row in teacher_forced(policy_dir, weights, groups) for lp in row]
+    old = [lp for row in teacher_forced(policy_dir, {}, groups) for lp in row]
+    assert max(abs(a - b) for a, b in zip(engine_logprobs, new)) < 1e-4 < max(abs(a - b) for a, b in
+                                                                            zip(engine_logprobs, old))
     row = json.loads((Path(job.out_dir) / "metrics.jsonl").read_text().splitlines()[-1])
     assert row["groups"] == job.data.samples_per_iteration and row["actor_retries"] == 0
-    assert row["steps_taken"] == 1 and row["tokens_generated"] > 0
+    assert row["steps_taken"] == 1 and row["tokens_generated"] > 0 and row["buffer_hits"] > 0
     assert latest_checkpoint(job.out_dir) is not None
     learner.close()
