@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -408,6 +409,11 @@ def _latency_numbers(r: dict) -> str:
             f"{r['ms_per_token']:.2f} ms/token")
 
 
+def command_line(argv: Sequence[str]) -> str:
+    """The command as a shell would take it again (arguments with spaces quoted)."""
+    return shlex.join(["python", "bench/experiment.py", *argv])
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
@@ -504,7 +510,7 @@ def main(argv=None) -> None:
         runs = list(pool.map(lambda spec: run_one(spec, pinned, work), specs))
     print(f"training done after {time.time() - started:.0f} s", flush=True)
     evaluate_runs(job, prepared["pinned"], runs, args.eval_samples)
-    report = {"command": " ".join(["python", "bench/experiment.py", *(argv if argv is not None else sys.argv[1:])]),
+    report = {"command": command_line(argv if argv is not None else sys.argv[1:]),
               "config": {**vars(args), "seeds": seeds, "job": job.model_dump()},
               "policy": {"parameters": built.manifest["parameters"], "sft_final_loss": built.manifest["sft"]["final_loss"]},
               **prepared, "runs": [{k: v for k, v in r.items()} for r in runs], "aggregate": aggregate(runs)}

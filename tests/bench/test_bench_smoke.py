@@ -234,6 +234,15 @@ def test_variant_parsing_and_run_specs():
     assert "qs_grpo K=12 B=4 (search.k = 12, search.b = 4, buffer.hq_threshold = 1.6)" in experiment.variant_note({"runs": specs})
 
 
+def test_the_recorded_command_runs_as_given():
+    import shlex
+
+    argv = ["--seeds", "0,1", "--variant", "qs_grpo d=1.6 every unit:buffer.hq_threshold=1.6,search.expansion=every_unit"]
+    line = experiment.command_line(argv)
+    assert shlex.split(line) == ["python", "bench/experiment.py", *argv]
+    assert "'qs_grpo d=1.6 every unit:" in line
+
+
 def test_probe_table_and_write_doc_keep_outside_text(tmp_path):
     row = search_probe.method_row("direct", [{"tokens": 10, "responses": 2, "best": 2.1}], [2.05])
     probe = {"thresholds": [2.05], "g_direct": row, "variants": [{"search": row, "direct_equal_tokens": row}]}
