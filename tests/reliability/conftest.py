@@ -4,10 +4,9 @@
   tried, 5xx seen, faults survived ...). At teardown it is printed and, when the environment
   variable QSGRPO_RELIABILITY_OUT names a directory, written there as `<test name>.json`; that is
   how `python -m tests.reliability.report` collects the figures of docs/RELIABILITY.md.
-- `local_ray` (module): a new local Ray for the test module (2 CPUs, no dashboard, namespace
-  `qsgrpo-<module>`; its GCS takes a free port, never Redis's 6379), shut down after the module.
-- `api_factory`, `ray_head`: the live-service fixtures of tests/services/conftest.py (a uvicorn
-  API process on 127.0.0.1, a token-authenticated Ray head), reused as they are.
+- `api_factory`, `ray_head`, `local_ray`: the Ray and live-service fixtures of
+  tests/services/conftest.py (a uvicorn API process on 127.0.0.1, a token-authenticated Ray head,
+  a new local Ray per test module), reused as they are.
 """
 from __future__ import annotations
 
@@ -19,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.reliability.helpers import OUT_ENV, REPO
-from tests.services.conftest import api_factory, ray_head  # noqa: F401
+from tests.reliability.helpers import OUT_ENV
+from tests.services.conftest import api_factory, local_ray, ray_head  # noqa: F401
 
 
 @pytest.fixture
@@ -36,15 +35,3 @@ def figures(request):
         Path(out).mkdir(parents=True, exist_ok=True)
         name = re.sub(r"[^A-Za-z0-9_.-]", "_", request.node.name)
         (Path(out) / f"{name}.json").write_text(json.dumps(record, indent=2, sort_keys=True))
-
-
-@pytest.fixture(scope="module")
-def local_ray(request):
-    import ray
-
-    env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
-    namespace = "qsgrpo-" + request.module.__name__.rsplit(".", 1)[-1].replace("_", "-")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, namespace=namespace,
-             runtime_env={"env_vars": env})
-    yield
-    ray.shutdown()

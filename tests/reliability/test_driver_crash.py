@@ -29,7 +29,8 @@ from pathlib import Path
 
 import pytest
 import redis
-from safetensors.torch import load_file
+
+from tests.reliability.helpers import policy_weights
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 ENTRY = "tests.reliability.crash_training:run_training"
@@ -54,10 +55,6 @@ def wait_for_checkpoint(out_dir: Path, step: int, timeout_s: float = 400) -> Non
     while latest_step(out_dir) < step:
         assert time.monotonic() < deadline, f"no checkpoint {step} in {out_dir}"
         time.sleep(0.1)
-
-
-def policy_weights(out_dir: Path, step: int) -> dict:
-    return load_file(out_dir / "checkpoints" / f"step_{step}" / "policy" / "model.safetensors")
 
 
 def same_weights(a: dict, b: dict) -> bool:

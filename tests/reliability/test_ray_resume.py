@@ -33,10 +33,11 @@ from pathlib import Path
 
 import pytest
 import redis
-import torch
 from safetensors.torch import load_file
 
+from bench.bench_e2e import read_metrics
 from tests.killers import KillWhenBusy
+from tests.reliability.helpers import policy_weights
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 ITERATIONS, STOP_AFTER, KILL_IN = 4, 2, 4
@@ -73,10 +74,6 @@ def kill_job_actors(name: str, timeout_s: float = 60.0) -> None:
             except ValueError:  # not registered (any more)
                 names.remove(n)
         time.sleep(0.1)
-
-
-def weights(out_dir: Path, step: int) -> dict[str, torch.Tensor]:
-    return load_file(out_dir / "checkpoints" / f"step_{step}" / "policy" / "model.safetensors")
 
 
 def max_gap(a: dict, b: dict) -> float:
@@ -121,10 +118,10 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     crashes[0].join(timeout=10)
     assert crashes[0].killed_at is not None
 
-    series = [json.loads(r) for r in (Path(job.out_dir) / "metrics.jsonl").read_text().splitlines()]
+    series = read_metrics(job.out_dir)
     assert [r["step"] for r in series] == list(range(1, ITERATIONS + 1))
     assert [r["actor_retries"] for r in series] == [int(s == KILL_IN) for s in range(1, ITERATIONS + 1)]
-    straight_series = [json.loads(r) for r in (Path(straight.out_dir) / "metrics.jsonl").read_text().splitlines()]
+    straight_series = read_metrics(straight.out_dir)
     assert [r["reward_mean"] for r in series] == [r["reward_mean"] for r in straight_series]
     assert sum(r["buffer_hits"] for r in series[STOP_AFTER:]) > 0  # the resumed run used the kept entries
 
@@ -134,12 +131,12 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
         assert sample_id in after and (after[sample_id] == raw or
                                        json.loads(after[sample_id])["reward"] > json.loads(raw)["reward"])
 
-    at_stop, final = weights(Path(straight.out_dir), STOP_AFTER), weights(Path(straight.out_dir), ITERATIONS)
+    at_stop, final = policy_weights(straight.out_dir, STOP_AFTER), policy_weights(straight.out_dir, ITERATIONS)
     sft = load_file(cache / "tiny" / "model" / "model.safetensors")
     moved = [max_gap({k: sft[k] for k in w}, w) for w in (at_stop, final)]
     assert min(moved) > 1e-4, f"the updates left the weights at the SFT policy (max change {moved})"
-    assert max_gap(weights(Path(job.out_dir), STOP_AFTER), at_stop) == 0.0
-    assert max_gap(weights(Path(job.out_dir), ITERATIONS), final) == 0.0
+    assert max_gap(policy_weights(job.out_dir, STOP_AFTER), at_stop) == 0.0
+    assert max_gap(policy_weights(job.out_dir, ITERATIONS), final) == 0.0
     figures.update(job_stops_resumed=1, actor_deaths_survived=1, resumed_from_step=STOP_AFTER, iterations=ITERATIONS,
                    buffer_entries_at_stop=len(snapshot), buffer_entries_after=len(after),
                    max_weight_change_from_sft=moved[1], final_weights_equal_uninterrupted=True)

@@ -5,6 +5,9 @@ functions of `services.local` (the README's quick start).
 - `ray_head` (session): `ray start --head --block` with token auth (a random RAY_AUTH_TOKEN), its
   GCS on a free port (not 6379), every other Ray port free, in a short temp dir; fast metrics
   reporting and no drain at shutdown. Training drivers it runs use `FAKE_ITER_S` per iteration.
+- `local_ray` (module): a new local Ray for the test module (`address="local"`, 2 CPUs, no
+  dashboard, namespace `qsgrpo-<module>`; its GCS takes a random free port, never Redis's 6379),
+  workers importing this checkout single-threaded; shut down after the module.
 - `api_factory` (module): starts `python -m services` against that Ray head and Redis with its
   own key prefix and data root; `api.restart()` kills (SIGKILL) and restarts it on the same port.
 """
@@ -23,6 +26,7 @@ import pytest
 
 from services.local import Child, free_port, start_api, start_ray_head
 
+REPO = Path(__file__).resolve().parents[2]
 FAKE_ENTRY = "tests.services.fake_training:run_training"
 FAKE_ITER_S = 0.3
 
@@ -37,6 +41,20 @@ class RayHead:
 
     def env(self) -> dict[str, str]:
         return {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": self.token}
+
+
+@pytest.fixture(scope="module")
+def local_ray(request):
+    import ray
+
+    started = time.perf_counter()
+    env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
+    namespace = "qsgrpo-" + request.module.__name__.rsplit(".", 1)[-1].replace("_", "-")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, namespace=namespace,
+             runtime_env={"env_vars": env})
+    print(f"ray.init: {time.perf_counter() - started:.1f} s, GCS {ray.get_runtime_context().gcs_address}")
+    yield
+    ray.shutdown()
 
 
 @pytest.fixture(scope="session")

@@ -4,8 +4,8 @@ vLLM engines inside the rollout actors (issue 5, items 1 and 2).
 Setup, once for the module: a tiny random Llama (policy.toymodel preset "tiny") with the toy
 policy's tokenizer (policy.tokenizer: format tags and <|response|>), trained here on the prompts and
 teacher responses of generated samples; six samples from driving.scenes; a new local Ray started
-with `ray.init(address="local", num_cpus=2, include_dashboard=False)` (its GCS takes a random free
-port, never Redis's 6379; `address="local"` ignores any other cluster on the machine); one
+by the `local_ray` fixture of tests/services/conftest.py (`address="local"`: its GCS takes a random
+free port, never Redis's 6379, and it ignores any other cluster on the machine); one
 `RayRollouts` with two rollout actors (0.5 CPU and a 64 MiB KV cache each) and the "memory" buffer,
 i.e. a third, named buffer actor. The tests share that one pool and run in file order: the first
 test that uses it needs the actors' engines fresh (it asserts so).
@@ -39,7 +39,6 @@ from services.ray_backend import (RayLearner, RayRollouts, actor_side_buffer, bu
                                   shared_buffer)
 from services.wire import from_wire
 
-REPO = Path(__file__).resolve().parents[2]
 JOB = {"name": "raytest", "mode": "qs_grpo", "benchmark": "navsim", "seed": 7, "iterations": 1, "evaluate": False,
        "search": {"k": 2, "b": 2, "d": 2, "max_tokens": 24}, "group": {"g": 3, "topup_rounds": 1},
        "data": {"samples_per_iteration": 4}, "engine": {"max_model_len": 768, "kv_cache_gib": 1 / 16},
@@ -88,17 +87,6 @@ def tokenizer(policy_dir):
 
 
 @pytest.fixture(scope="module")
-def local_ray():
-    started = time.perf_counter()
-    env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, namespace="qsgrpo-test",
-             runtime_env={"env_vars": env})
-    print(f"ray.init: {time.perf_counter() - started:.1f} s, GCS {ray.get_runtime_context().gcs_address}")
-    yield
-    ray.shutdown()
-
-
-@pytest.fixture(scope="module")
 def rollouts(local_ray, job, policy_dir):
     started = time.perf_counter()
     pool = RayRollouts(job, policy_dir)
@@ -132,6 +120,16 @@ def local_groups(job, policy_dir, tokenizer, shard):
         engine.close()
 
 
+def teacher_entry(sample, tokenizer, job) -> BufferEntry:
+    """The teacher's response to `sample` as a buffer entry (version 0), scored by the job's reward."""
+    from driving.teacher import teacher_response
+    from policy.prompting import encode_response
+
+    text = teacher_response(sample)
+    return BufferEntry(sample.sample_id, text, encode_response(tokenizer, text), get_reward(job.reward_name)(text, sample),
+                       0, time.time())
+
+
 def perturbed(policy_dir, seed: int, scale: float = 0.05) -> dict[str, torch.Tensor]:
     from learner.model import load_policy, state_dict_for_engine
 
@@ -154,6 +152,13 @@ def teacher_forced(policy_dir, weights, groups) -> list[list[float]]:
             logp = continuation_logprobs(model, batch)[0]
         out += [logp[i, :len(m.token_ids)].tolist() for i, m in enumerate(g.members)]
     return out
+
+
+def engine_gap(policy_dir, weights, groups) -> float:
+    """Largest gap between the engines' log-probs of the groups' members and transformers' under `weights`."""
+    engine = [lp for g in groups for m in g.members for lp in m.logprobs]
+    forced = [lp for row in teacher_forced(policy_dir, weights, groups) for lp in row]
+    return max(abs(a - b) for a, b in zip(engine, forced))
 
 
 def test_shards_are_contiguous_and_balanced():
@@ -234,24 +239,18 @@ def test_weights_by_reference_advance_versions_and_stale_rollouts_are_refused(ro
         rollouts.rollout(samples[:2], 0)
     groups, _ = rollouts.rollout(samples[:4], 1)
     assert all(m.version == 1 for g in groups for m in g.members)
-    engine_logprobs = [list(m.logprobs) for g in groups for m in g.members]
-    new, old = teacher_forced(policy_dir, weights, groups), teacher_forced(policy_dir, {}, groups)
-    gaps_new = [abs(a - b) for e, t in zip(engine_logprobs, new) for a, b in zip(e, t)]
-    gaps_old = [abs(a - b) for e, t in zip(engine_logprobs, old) for a, b in zip(e, t)]
-    assert max(gaps_new) < 1e-4 < max(gaps_old)  # the actors sample with the pushed weights
+    # the actors sample with the pushed weights
+    assert engine_gap(policy_dir, weights, groups) < 1e-4 < engine_gap(policy_dir, {}, groups)
     rollouts.push_weights(perturbed(policy_dir, seed=2), 2)  # a plain dict is put once by the backend
     assert rollouts.versions() == [2, 2]
 
 
 def test_actors_share_the_memory_buffer(rollouts, tokenizer, samples, job):
     from driving.teacher import teacher_response
-    from policy.prompting import encode_response
 
-    reward = get_reward(job.reward_name)
     chosen = [samples[0], samples[3]]  # one in each actor's shard
     for s in chosen:
-        text = teacher_response(s)
-        entry = BufferEntry(s.sample_id, text, encode_response(tokenizer, text), reward(text, s), 0, time.time())
+        entry = teacher_entry(s, tokenizer, job)
         assert entry.reward >= HQ_THRESHOLD[job.benchmark] and rollouts.buffer.offer(entry)
     groups, _ = rollouts.rollout(samples[:4], 2)
     by_id = {g.sample_id: g for g in groups}
@@ -304,8 +303,6 @@ def test_a_shard_draws_the_same_whatever_its_actor_went_through(rollouts, sample
 def test_the_loop_runs_unchanged_over_ray_actors(rollouts, local_ray, job, policy_dir, tokenizer, samples):
     import json
 
-    from driving.teacher import teacher_response
-    from policy.prompting import encode_response
     from qsgrpo.checkpoint import latest_checkpoint
     from qsgrpo.loop import train
 
@@ -318,22 +315,15 @@ def test_the_loop_runs_unchanged_over_ray_actors(rollouts, local_ray, job, polic
     rollouts.push_weights(learner.export_weights(), learner.version)  # engines back on pi_0, by reference
     assert rollouts.versions() == [0, 0]
     rollouts.buffer.clear()
-    reward = get_reward(job.reward_name)
     for s in samples:
-        text = teacher_response(s)
-        rollouts.buffer.offer(BufferEntry(s.sample_id, text, encode_response(tokenizer, text), reward(text, s), 0,
-                                          time.time()))
+        rollouts.buffer.offer(teacher_entry(s, tokenizer, job))
     assert len(rollouts.buffer) > 0
     result = train(trained, rollouts, learner, samples, tokenizer)
     assert result == {"state": "succeeded", "step": 1}
     assert learner.version == 1 and rollouts.versions() == [1, 1]
     weights = from_wire(ray.get(learner.export_weights()))
     groups, _ = rollouts.rollout(samples[:2], 1)  # the actors sample with the learner's new weights
-    engine_logprobs = [lp for g in groups for m in g.members for lp in m.logprobs]
-    new = [lp for row in teacher_forced(policy_dir, weights, groups) for lp in row]
-    old = [lp for row in teacher_forced(policy_dir, {}, groups) for lp in row]
-    assert max(abs(a - b) for a, b in zip(engine_logprobs, new)) < 1e-4 < max(abs(a - b) for a, b in
-                                                                            zip(engine_logprobs, old))
+    assert engine_gap(policy_dir, weights, groups) < 1e-4 < engine_gap(policy_dir, {}, groups)
     row = json.loads((Path(job.out_dir) / "metrics.jsonl").read_text().splitlines()[-1])
     assert row["groups"] == job.data.samples_per_iteration and row["actor_retries"] == 0
     assert row["steps_taken"] == 1 and row["tokens_generated"] > 0 and row["buffer_hits"] > 0
