@@ -21,7 +21,10 @@ def weighted(ep, ttc, c):
 
 
 def test_free_driving_scores_one():
-    r = pdm_score(straight_poses(10.0), road_scene(reference_progress=40.0))
+    # The reference planner gets less far (35 m) than the ego's 40 m, so EP = own / max(own, 35) is 1
+    # exactly. With a reference of exactly 40 m, EP would hang on the last bit of the route projection
+    # (39.99999999999999 m on an AMD EPYC, 40.0 elsewhere).
+    r = pdm_score(straight_poses(10.0), road_scene(reference_progress=35.0))
     assert (r.nc, r.dac, r.ep, r.ttc, r.comfort, r.score) == (1, 1, 1, 1, 1, 1)
     assert r.progress == pytest.approx(40.0, abs=0.05)  # 10 m/s for 4 s
 
