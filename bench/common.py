@@ -126,7 +126,8 @@ def targets_table(targets: Sequence[dict]) -> str:
 
 
 def machine_info() -> dict[str, Any]:
-    """Cores, load average, platform and accelerator (if torch is already imported and sees one)."""
+    """Cores, load average, platform; where torch is already imported, its threads, the CPU's model and
+    kernel level (`policy.build.cpu_identity`) and the accelerator, if it sees one."""
     info: dict[str, Any] = {"cpus": os.cpu_count(), "load_avg": list(os.getloadavg()),
                             "platform": platform.platform(), "python": platform.python_version(),
                             "processor": platform.processor() or platform.machine()}
@@ -134,6 +135,9 @@ def machine_info() -> dict[str, Any]:
     if torch is not None:
         info["torch"] = torch.__version__
         info["torch_threads"] = torch.get_num_threads()
+        from policy.build import cpu_identity  # imports torch, which is already loaded here
+
+        info["cpu"] = cpu_identity()  # float results (and so a toy build) agree only on the same kind
         info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
     return info
 
@@ -197,7 +201,9 @@ def machine_line(machine: dict[str, Any]) -> str:
     """'2 CPUs, load 5.1 -> 6.0 (1-min avg), Linux-..., GPU: none' for printing under a table."""
     start = machine.get("load_avg_start", machine.get("load_avg", [float("nan")]))[0]
     end = machine.get("load_avg_end", machine.get("load_avg", [float("nan")]))[0]
-    return (f"{machine.get('cpus')} CPUs, 1-min load {start:.1f} -> {end:.1f}, {machine.get('platform')}, "
+    cpu = machine.get("cpu")
+    model = f" ({cpu['model']}, {cpu['torch_capability']})" if cpu else ""
+    return (f"{machine.get('cpus')} CPUs{model}, 1-min load {start:.1f} -> {end:.1f}, {machine.get('platform')}, "
             f"GPU: {machine.get('gpu') or 'none'}")
 
 

@@ -11,6 +11,11 @@ comments excluded) of the modules that decide the training bytes and the trainin
 prompts, teacher, response format, tokenizer, prompting, model, SFT); a code change to any of them
 rebuilds, so a cached policy never silently disagrees with the current prompt format. A build writes into a temporary sibling directory
 and renames it into place at the end, so an interrupted build leaves no half-written cache.
+
+Reproducibility: a build is bit-for-bit repeatable on one kind of CPU, not across kinds. torch and
+numpy pick their kernels by the CPU's vector extensions (AVX2, AVX-512), whose float results differ
+in the last bits, and 600 SFT steps amplify that into a different policy (docs/POLICY.md,
+"Measured"). The manifest records the CPU (`cpu`, from `cpu_identity`) so two builds can be told apart.
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ import hashlib
 import json
 import logging
 import os
+import platform
 import shutil
 import time
 from dataclasses import dataclass
@@ -75,6 +81,19 @@ class BuildResult:
     splits: dict[str, Path]
     manifest: dict[str, Any]
     reused: bool
+
+
+def cpu_identity() -> dict[str, str]:
+    """The CPU's model name (/proc/cpuinfo, else the platform's) and torch's kernel level on it
+    ("AVX2", "AVX512", ...): what decides whether two machines' float results agree bit for bit."""
+    model = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        pass
+    return {"model": model or platform.processor() or platform.machine(),
+            "torch_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 def _code_fingerprint(source: str) -> bytes:
@@ -219,6 +238,7 @@ def _build_into(preset: Preset, root: Path, progress: bool) -> dict[str, Any]:
                 "losses_every_10": result.losses[::10], "tokens_seen": result.tokens_seen},
         "timings": timings,
         "torch_threads": torch.get_num_threads(),
+        "cpu": cpu_identity(),
         "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     (root / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")

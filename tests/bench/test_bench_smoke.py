@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import pytest
+import torch
 
 from bench import bench_e2e, bench_engine, bench_latency, bench_learner, bench_weight_push, experiment, search_probe
-from bench.common import (Run, Stopwatch, TimedEngine, check_payload, fmt, format_table, mean_spread, percentile,
-                          ratio, summary_stats, target, write_json)
+from bench.common import (Run, Stopwatch, TimedEngine, check_payload, fmt, format_table, machine_line, mean_spread,
+                          percentile, ratio, summary_stats, target, write_json)
 
 
 # ------------------------------------------------------------------------------------ common
@@ -65,6 +67,9 @@ def test_run_payload_shape_and_json_round_trip(tmp_path):
     check_payload(payload)
     assert payload["bench"] == "demo" and payload["results"] == {"value": 2.5} and payload["config"] == {"k": 1}
     assert len(payload["machine"]["load_avg_start"]) == 3 and len(payload["machine"]["load_avg_end"]) == 3
+    cpu = payload["machine"]["cpu"]  # torch is loaded in this process, so the CPU's kind is recorded
+    assert cpu["torch_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert machine_line(payload["machine"]).startswith(f"{os.cpu_count()} CPUs ({cpu['model']}, {cpu['torch_capability']}),")
     with pytest.raises(ValueError):
         check_payload({"bench": "x"})
     write_json(tmp_path / "p.json", {"path": tmp_path})
@@ -216,6 +221,13 @@ def test_method_row_and_beyond_spread():
     assert experiment.beyond_spread(a, b) is True and experiment.beyond_spread(b, a) is False
     assert experiment.beyond_spread({"mean": 0.85, "std": 0.1}, b) is False  # 0.15 < 0.2
     assert experiment.beyond_spread({"mean": None, "std": None}, b) is None
+
+
+def test_the_block_names_the_cpu_where_the_record_has_it():
+    machine = {"cpus": 2, "load_avg_start": [1.0] * 3, "load_avg_end": [2.0] * 3}
+    assert experiment.cpu_label(machine) == ""  # records made before the CPU was kept render as they were
+    machine["cpu"] = {"model": "AMD EPYC", "torch_capability": "AVX2"}
+    assert experiment.cpu_label(machine) == " (AMD EPYC, torch kernels AVX2)"
 
 
 def test_variant_parsing_and_run_specs():
