@@ -137,7 +137,7 @@ def machine_info() -> dict[str, Any]:
         info["torch_threads"] = torch.get_num_threads()
         from policy.build import cpu_identity  # imports torch, which is already loaded here
 
-        info["cpu"] = cpu_identity()  # float results (and so a toy build) agree only on the same kind
+        info["cpu"] = cpu_identity()  # two CPUs can differ in float results, and so in a toy build
         info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
     return info
 

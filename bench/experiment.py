@@ -288,7 +288,7 @@ def variant_note(report: dict) -> str:
 
 def cpu_label(machine: dict) -> str:
     """' (AMD EPYC, torch kernels AVX2)' where the record has the CPU (bench.common.machine_info); the
-    toy build and every number after it reproduce bit for bit only on the same kind of CPU."""
+    toy build and every number after it reproduce bit for bit on one machine, not necessarily on another CPU."""
     cpu = machine.get("cpu")
     return f" ({cpu['model']}, torch kernels {cpu['torch_capability']})" if cpu else ""
 

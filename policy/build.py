@@ -12,10 +12,10 @@ prompts, teacher, response format, tokenizer, prompting, model, SFT); a code cha
 rebuilds, so a cached policy never silently disagrees with the current prompt format. A build writes into a temporary sibling directory
 and renames it into place at the end, so an interrupted build leaves no half-written cache.
 
-Reproducibility: a build is bit-for-bit repeatable on one kind of CPU, not across kinds. torch and
-numpy pick their kernels by the CPU's vector extensions (AVX2, AVX-512), whose float results differ
-in the last bits, and 600 SFT steps amplify that into a different policy (docs/POLICY.md,
-"Measured"). The manifest records the CPU (`cpu`, from `cpu_identity`) so two builds can be told apart.
+Reproducibility: a build is bit-for-bit repeatable on one machine, not across machines: the same
+preset built on another CPU came out a different policy (docs/POLICY.md, "Measured"), presumably
+because torch and numpy pick kernels by the CPU's vector extensions (AVX2, AVX-512), whose float
+results differ in the last bits, and 600 SFT steps amplify that. The manifest records the CPU (`cpu`, from `cpu_identity`) so two builds can be told apart.
 """
 from __future__ import annotations
 

@@ -32,7 +32,7 @@ def test_tiny_build_layout_and_manifest(toy_cache):
     assert config["architectures"] == ["LlamaForCausalLM"] and config["hidden_size"] == 64
     assert manifest["response_tokens"]["max"] <= 300
     assert manifest["sft"]["final_loss"] < 0.5 * manifest["sft"]["first_loss"]
-    # The CPU it was built on: a build repeats bit for bit only on the same kind (module docstring).
+    # The CPU it was built on: builds on two CPUs can differ (policy.build module docstring).
     assert manifest["cpu"]["torch_capability"] == torch.backends.cpu.get_cpu_capability()
     names = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
              if line.startswith("model name")] if Path("/proc/cpuinfo").exists() else []
