@@ -197,13 +197,18 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"not JSON-able: {type(value).__name__}")
 
 
+def cpu_label(machine: dict[str, Any]) -> str:
+    """' (AMD EPYC, torch kernels AVX2)' where the record has the CPU (`machine_info`), else '' (records
+    made before it was kept): a toy build, and every number after it, can differ on another CPU."""
+    cpu = machine.get("cpu")
+    return f" ({cpu['model']}, torch kernels {cpu['torch_capability']})" if cpu else ""
+
+
 def machine_line(machine: dict[str, Any]) -> str:
     """'2 CPUs, load 5.1 -> 6.0 (1-min avg), Linux-..., GPU: none' for printing under a table."""
     start = machine.get("load_avg_start", machine.get("load_avg", [float("nan")]))[0]
     end = machine.get("load_avg_end", machine.get("load_avg", [float("nan")]))[0]
-    cpu = machine.get("cpu")
-    model = f" ({cpu['model']}, {cpu['torch_capability']})" if cpu else ""
-    return (f"{machine.get('cpus')} CPUs{model}, 1-min load {start:.1f} -> {end:.1f}, {machine.get('platform')}, "
+    return (f"{machine.get('cpus')} CPUs{cpu_label(machine)}, 1-min load {start:.1f} -> {end:.1f}, {machine.get('platform')}, "
             f"GPU: {machine.get('gpu') or 'none'}")
 
 

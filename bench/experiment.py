@@ -40,8 +40,8 @@ from typing import Sequence
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import (machine_info, mean_spread, pinned_overrides, pinned_policy, set_threads, toy_policy,  # noqa: E402
-                          write_json)
+from bench.common import (cpu_label, machine_info, mean_spread, pinned_overrides, pinned_policy,  # noqa: E402
+                          set_threads, toy_policy, write_json)
 from bench.bench_e2e import read_metrics, train_command  # noqa: E402
 from driving.datasets import load_jsonl  # noqa: E402
 from bench.search_probe import paired_table, probe_table, search_probe, shape_table  # noqa: E402
@@ -284,13 +284,6 @@ def variant_note(report: dict) -> str:
     own = {r["tag"]: r.get("overrides") or {} for r in report["runs"]}
     parts = [f"{tag} ({', '.join(f'{k} = {v}' for k, v in o.items())})" for tag, o in own.items() if o]
     return f" Runs with their own overrides: {'; '.join(parts)}." if parts else ""
-
-
-def cpu_label(machine: dict) -> str:
-    """' (AMD EPYC, torch kernels AVX2)' where the record has the CPU (bench.common.machine_info); the
-    toy build and every number after it reproduce bit for bit on one machine, not necessarily on another CPU."""
-    cpu = machine.get("cpu")
-    return f" ({cpu['model']}, torch kernels {cpu['torch_capability']})" if cpu else ""
 
 
 def render_block(report: dict) -> str:

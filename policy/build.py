@@ -15,7 +15,8 @@ and renames it into place at the end, so an interrupted build leaves no half-wri
 Reproducibility: a build is bit-for-bit repeatable on one machine, not across machines: the same
 preset built on another CPU came out a different policy (docs/POLICY.md, "Measured"), presumably
 because torch and numpy pick kernels by the CPU's vector extensions (AVX2, AVX-512), whose float
-results differ in the last bits, and 600 SFT steps amplify that. The manifest records the CPU (`cpu`, from `cpu_identity`) so two builds can be told apart.
+results differ in the last bits, and 600 SFT steps amplify that. The manifest records the CPU
+(`cpu`, from `cpu_identity`) so two builds can be told apart.
 """
 from __future__ import annotations
 

@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from bench import bench_e2e, bench_engine, bench_latency, bench_learner, bench_weight_push, experiment, search_probe
-from bench.common import (Run, Stopwatch, TimedEngine, check_payload, fmt, format_table, machine_line, mean_spread,
-                          percentile, ratio, summary_stats, target, write_json)
+from bench.common import (Run, Stopwatch, TimedEngine, check_payload, cpu_label, fmt, format_table, machine_line,
+                          mean_spread, percentile, ratio, summary_stats, target, write_json)
 
 
 # ------------------------------------------------------------------------------------ common
@@ -69,7 +69,7 @@ def test_run_payload_shape_and_json_round_trip(tmp_path):
     assert len(payload["machine"]["load_avg_start"]) == 3 and len(payload["machine"]["load_avg_end"]) == 3
     cpu = payload["machine"]["cpu"]  # torch is loaded in this process, so the CPU's kind is recorded
     assert cpu["torch_capability"] == torch.backends.cpu.get_cpu_capability()
-    assert machine_line(payload["machine"]).startswith(f"{os.cpu_count()} CPUs ({cpu['model']}, {cpu['torch_capability']}),")
+    assert machine_line(payload["machine"]).startswith(f"{os.cpu_count()} CPUs ({cpu['model']}, torch kernels {cpu['torch_capability']}),")
     with pytest.raises(ValueError):
         check_payload({"bench": "x"})
     write_json(tmp_path / "p.json", {"path": tmp_path})
@@ -225,9 +225,9 @@ def test_method_row_and_beyond_spread():
 
 def test_the_block_names_the_cpu_where_the_record_has_it():
     machine = {"cpus": 2, "load_avg_start": [1.0] * 3, "load_avg_end": [2.0] * 3}
-    assert experiment.cpu_label(machine) == ""  # records made before the CPU was kept render as they were
+    assert cpu_label(machine) == ""  # records made before the CPU was kept render as they were
     machine["cpu"] = {"model": "AMD EPYC", "torch_capability": "AVX2"}
-    assert experiment.cpu_label(machine) == " (AMD EPYC, torch kernels AVX2)"
+    assert cpu_label(machine) == " (AMD EPYC, torch kernels AVX2)"
 
 
 def test_variant_parsing_and_run_specs():
