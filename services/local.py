@@ -30,9 +30,11 @@ from pathlib import Path
 from typing import Callable
 
 RESERVED_PORTS = frozenset({6379, 8000, 8265, 10001})
-# The README's toy job: tiny policy, two iterations, small search budget, no evaluation.
+# The README's toy job: tiny policy, two iterations, small search budget, no evaluation. Its
+# max_tokens covers the tiny policy's longest SFT response (256 tokens; tests/services/test_deploy_files.py),
+# so responses can end in a scoreable answer: a shorter budget cuts every one, scores 0 and trains nothing.
 TOY_JOB = {"name": "toy", "iterations": 2, "evaluate": False, "policy": {"preset": "tiny"},
-           "search": {"k": 2, "b": 2, "d": 2, "max_tokens": 64}, "group": {"g": 4},
+           "search": {"k": 2, "b": 2, "d": 2, "max_tokens": 288}, "group": {"g": 4},
            "data": {"samples_per_iteration": 2}}
 VENV_BIN = str(Path(sys.executable).parent)
 

@@ -72,3 +72,15 @@ def test_docker_compose_validates_and_refuses_missing_secrets():
         env = {**base, **{k: v for k, v in SECRETS.items() if k != missing}}
         refused = subprocess.run(command, env=env, capture_output=True, text=True, timeout=60)
         assert refused.returncode != 0 and f"set {missing}" in refused.stderr, (missing, refused.stderr)
+
+
+def test_the_toy_job_budget_lets_the_tiny_policy_finish_its_responses(toy_cache):
+    """With a response budget under the tiny policy's SFT response lengths every response is cut
+    before its answer: format-invalid, reward 0, no advantage, a job that trains nothing (the toy
+    job had max_tokens 64 against responses of 133-256 tokens)."""
+    from qsgrpo.config import JobConfig
+
+    manifest = json.loads((toy_cache / TOY_JOB["policy"]["preset"] / "manifest.json").read_text())
+    job = JobConfig.model_validate(TOY_JOB)
+    assert job.search.max_tokens >= manifest["response_tokens"]["max"]
+    assert manifest["prompt_tokens"]["max"] + job.search.max_tokens <= job.engine.max_model_len
