@@ -6,9 +6,16 @@ from typing import Sequence
 from actor.groups import Group
 
 
-def group_metrics(groups: Sequence[Group], hq_threshold: float) -> dict[str, float]:
-    """Rewards of the training groups, branch and buffer counts, and summed search statistics."""
+def group_metrics(groups: Sequence[Group], hq_threshold: float, max_tokens: int | None = None) -> dict[str, float]:
+    """Rewards of the training groups, branch and buffer counts, and summed search statistics.
+
+    `response_length_mean` is the mean generated length of the groups' responses in tokens. With the
+    job's response budget `max_tokens` (SearchConfig: it bounds a whole response), `clip_ratio` is the
+    fraction of them that reached it, i.e. were cut by the budget, not ended by the policy (verl's
+    response_length/clip_ratio): near 1 the budget is too small and most responses cannot score.
+    """
     rewards = [m.reward for g in groups for m in g.members]
+    lengths = [len(m.token_ids) for g in groups for m in g.members]
     best = [max(m.reward for m in g.members) for g in groups if g.members]  # grpo groups are in sampling order
     searches = [g.search for g in groups if g.search is not None]
     out: dict[str, float] = {
@@ -20,6 +27,7 @@ def group_metrics(groups: Sequence[Group], hq_threshold: float) -> dict[str, flo
         "frac_hq": _mean([float(r >= hq_threshold) for r in rewards]),
         "frac_groups_hq": _mean([float(r >= hq_threshold) for r in best]),
         "format_valid": _mean([float(r > 0) for r in rewards]),
+        "response_length_mean": _mean(lengths),
         "short_groups": sum(g.short for g in groups),
         "buffer_hits": sum(g.branch == "cache" for g in groups),
         "buffer_writes": sum(g.buffer_written for g in groups),
@@ -29,6 +37,8 @@ def group_metrics(groups: Sequence[Group], hq_threshold: float) -> dict[str, flo
     }
     for key in ("simulations", "nodes", "generated_tokens", "cached_prefix_tokens", "prefix_tokens"):
         out[f"search_{key}"] = float(sum(getattr(s, key) for s in searches))
+    if max_tokens is not None:
+        out["clip_ratio"] = _mean([float(n >= max_tokens) for n in lengths])
     out["search_early_stops"] = float(sum(s.early_stopped for s in searches))
     out["search_cache_hit_ratio"] = (
         out["search_cached_prefix_tokens"] / out["search_prefix_tokens"] if out["search_prefix_tokens"] else 0.0)

@@ -1,4 +1,4 @@
-"""The job page (`GET /jobs/{id}/dashboard`): reward, KL and buffer curves as inline SVG.
+"""The job page (`GET /jobs/{id}/dashboard`): reward, KL, response-validity and buffer curves as inline SVG.
 
 A pure function of a job record and its metric series: one self-contained HTML page, no script,
 no CDN, so it works offline and behind any proxy. Each chart scales its own series to the plot
@@ -16,6 +16,7 @@ from services.registry import ACTIVE_STATES, JobRecord
 CHARTS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Reward", ("reward_mean", "reward_max")),
     ("KL to the reference policy", ("kl_mean",)),
+    ("Responses: format-valid, cut by max_tokens", ("format_valid", "clip_ratio")),
     ("High-quality buffer", ("buffer_size", "buffer_hits")),
 )
 COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd")

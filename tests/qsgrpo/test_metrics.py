@@ -3,8 +3,8 @@ from actor.groups import Group, GroupMember
 from qsgrpo.metrics import group_metrics
 
 
-def _member(reward: float) -> GroupMember:
-    return GroupMember((1,), f"r{reward}", reward, (0.0,), "roll", 0, 0)
+def _member(reward: float, length: int = 1) -> GroupMember:
+    return GroupMember((1,) * length, f"r{reward}", reward, (0.0,) * length, "roll", 0, 0)
 
 
 def test_best_reward_is_the_group_maximum_whatever_the_member_order():
@@ -15,3 +15,13 @@ def test_best_reward_is_the_group_maximum_whatever_the_member_order():
     assert out["frac_groups_hq"] == 0.5
     assert out["reward_max"] == 2.1 and out["responses"] == 5
     assert abs(out["reward_mean"] - (0.1 + 2.1 + 0.5 + 1.0 + 0.2) / 5) < 1e-12
+
+
+def test_clip_ratio_counts_the_responses_that_reached_the_budget():
+    cut, ended = _member(0.0, length=6), _member(1.2, length=4)
+    groups = [Group("a", (1,), [cut, ended, _member(0.3, length=2)], False, "grpo", "none"),
+              Group("b", (1,), [_member(0.0, length=6)], False, "no_cache", "none")]
+    out = group_metrics(groups, hq_threshold=2.05, max_tokens=6)
+    assert out["clip_ratio"] == 2 / 4
+    assert out["response_length_mean"] == (6 + 4 + 2 + 6) / 4
+    assert "clip_ratio" not in group_metrics(groups, hq_threshold=2.05)  # no budget given, no ratio

@@ -79,7 +79,7 @@ def test_metrics_reach_ray_and_the_dashboard_page(api, ray_head):
         page = client.get(f"/jobs/{job_id}/dashboard")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     html = page.text
-    assert "cdn" not in html.lower() and "<script" not in html and html.count("<svg") == 3
+    assert "cdn" not in html.lower() and "<script" not in html and html.count("<svg") == 4
     for name in ("reward_mean", "reward_max", "kl_mean", "buffer_size"):
         points = _polyline_points(html, name)
         assert len(points) == 5

@@ -43,4 +43,14 @@ def test_a_missing_value_breaks_the_line_and_text_is_escaped():
 def test_active_jobs_refresh_and_empty_series_render():
     page = render_dashboard(_record(state="running", step=0), [])
     assert 'http-equiv="refresh" content="5"' in page
-    assert page.count("<svg") == 3 and page.count("no data yet") == 3
+    assert page.count("<svg") == 4 and page.count("no data yet") == 4
+
+
+def test_the_response_chart_shows_cut_responses_beside_valid_ones():
+    series = [{"step": 1, "format_valid": 0.0, "clip_ratio": 1.0}, {"step": 2, "format_valid": 0.5, "clip_ratio": 0.25}]
+    page = render_dashboard(_record(step=2, iterations=2), series)
+    (valid,) = _polylines(page, "format_valid")
+    (clipped,) = _polylines(page, "clip_ratio")
+    # One chart, one scale over both series (0 .. 1): y = 188 - 160 * v.
+    assert [y for _, y in valid] == [188.0, 108.0] and [y for _, y in clipped] == [28.0, 148.0]
+    assert 'data-title="Responses: format-valid, cut by max_tokens"' in page

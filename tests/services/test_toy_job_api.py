@@ -43,4 +43,7 @@ def test_toy_job_runs_to_completion_through_the_api(api_factory):
     for entry in series:
         assert {"reward_mean", "kl_mean", "buffer_size"} <= set(entry), entry
         assert entry["reward_mean"] is None or math.isfinite(entry["reward_mean"])
+        # Most responses end before the budget (measured 0.125 here at 288 tokens; 0.875-1.0 at 64,
+        # where every response scored 0 and the job trained nothing).
+        assert entry["clip_ratio"] <= 0.5, entry
     assert page.status_code == 200 and page.text.count('data-series="reward_mean"') >= 1
