@@ -46,7 +46,8 @@ class SearchConfig(_Section):
                                   "(not SPEC 3, opt-in) adds all its units as a chain (actor/tree.py).")
     temperature: float = Field(1.0, gt=0, le=5, description="Sampling temperature of rollouts.")
     top_p: float = Field(1.0, gt=0, le=1, description="Nucleus sampling of rollouts.")
-    max_tokens: int = Field(320, ge=8, le=4096, description="Maximum generated tokens per suffix.")
+    max_tokens: int = Field(320, ge=8, le=4096, description="Token budget of a whole response; a suffix sampled "
+                                                            "below a node gets what the node's units leave.")
 
 
 class GroupConfig(_Section):
