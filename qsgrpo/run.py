@@ -46,6 +46,26 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
     return built.model_dir, built.splits["train"].parent
 
 
+def budget_warnings(job: JobConfig, model_dir: Path) -> list[str]:
+    """What the job's settings get wrong about the policy it starts from, as sentences to log.
+
+    A toy build's manifest (beside its `model/`) records the SFT responses' lengths. The SFT
+    policy writes responses about that long, so a `search.max_tokens` below the longest of them
+    cuts some responses before their answer, and a cut response scores 0 (the toy job once ran
+    at 64 tokens against responses of 133-256: every reward and every gradient was 0). The job
+    still runs; its `clip_ratio` metric shows how many responses were cut."""
+    manifest_file = model_dir.parent / "manifest.json"
+    if job.policy.model_path is not None or not manifest_file.exists():
+        return []
+    lengths = json.loads(manifest_file.read_text()).get("response_tokens")
+    if not lengths or lengths["max"] <= job.search.max_tokens:
+        return []
+    return [f"search.max_tokens = {job.search.max_tokens} is below the longest SFT response of policy "
+            f"preset {job.policy.preset!r} ({lengths['max']:.0f} tokens; median {lengths['p50']:.0f}, "
+            f"p95 {lengths['p95']:.0f}): responses that long are cut before their answer and score 0 "
+            f"(the clip_ratio metric counts them)"]
+
+
 def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> list[Sample]:
     """The training subset D_hard (SPEC 7): the job's own split, or selected from the toy train split
     by the SFT policy's greedy results. A selection depends only on the SFT policy and the rule, so
@@ -131,7 +151,8 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
             engine.load_weights(_fetch(learner.export_weights()), learner.version)
         evaluations["after"] = evaluate_sets(job, engine, tokenizer, data_dir, "after")
     summary = {**result, "job": job.name, "mode": job.mode, "hard_samples": len(hard), "resumed_from": start,
-               "buffer_size": rollouts.buffer_size(), "seconds": time.time() - started, "evaluation": evaluations}
+               "buffer_size": rollouts.buffer_size(), "seconds": time.time() - started, "evaluation": evaluations,
+               "warnings": p.warnings}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -147,6 +168,7 @@ class JobPieces:
     hard: list[Sample]
     rollouts: object  # a qsgrpo.loop.Rollouts backend
     learner: object
+    warnings: list[str]  # `budget_warnings`, logged when the job starts
 
 
 def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
@@ -155,11 +177,14 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
 
     seed_everything(job.seed)
     model_dir, data_dir = prepare_policy(job, progress)
+    warnings = budget_warnings(job, model_dir)
+    for warning in warnings:
+        log.warning("job %s: %s", job.name, warning)
     tokenizer = load_tokenizer(model_dir)
     engine = make_engine(job, str(model_dir))
     hard = hard_samples(job, engine, tokenizer, data_dir)
     rollouts, learner = build_backend(job, model_dir, engine, tokenizer)
-    return JobPieces(model_dir, data_dir, tokenizer, engine, hard, rollouts, learner)
+    return JobPieces(model_dir, data_dir, tokenizer, engine, hard, rollouts, learner, warnings)
 
 
 def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer):

@@ -61,6 +61,7 @@ def test_qs_grpo_run_updates_weights_and_writes_metrics(qs_run, toy_cache):
     assert any(not torch.equal(final[k], sft[k]) for k in sft)  # weights changed
     assert summary["buffer_size"] == rows[-1]["buffer_size"]
     assert rows[-1]["buffer_size"] <= job.data.max_hard_samples
+    assert summary["warnings"] == []  # 256 tokens hold the tiny policy's longest SFT response
 
 
 def test_buffer_fills_with_high_quality_responses(qs_run):
@@ -118,3 +119,20 @@ def test_grpo_mode_runs_without_search_or_buffer(tmp_path, toy_cache):
     for r in rows:
         assert r["searches"] == 0 and r["buffer_hits"] == 0 and r["buffer_size"] == 0
         assert r["responses"] == 3 * job.group.g  # G direct rollouts per sample
+
+
+def test_a_budget_below_the_sft_responses_is_warned_about_and_the_job_still_runs(tmp_path, toy_cache, caplog):
+    """Every tiny SFT response is 133-256 tokens long; at 128 the policy's responses are cut before
+    their answer and score 0. The job runs to the end and says why at its start."""
+    manifest = json.loads((Path(toy_cache) / "tiny" / "manifest.json").read_text())
+    job = _job(tmp_path, toy_cache, mode="grpo", iterations=1,
+               **{"search.max_tokens": 128, "data.samples_per_iteration": 1, "group.g": 2})
+    assert job.search.max_tokens < manifest["response_tokens"]["min"]
+    with caplog.at_level("WARNING", logger="qsgrpo.run"):
+        summary = run_training(job)
+    assert summary["state"] == "succeeded"
+    [warning] = summary["warnings"]
+    assert "search.max_tokens = 128" in warning and f"({manifest['response_tokens']['max']:.0f} tokens" in warning
+    assert any(warning in r.getMessage() for r in caplog.records if r.levelname == "WARNING")
+    [row] = _rows(Path(job.out_dir))
+    assert row["clip_ratio"] == 1.0 and row["reward_mean"] == 0.0

@@ -39,6 +39,7 @@ def test_toy_job_runs_to_completion_through_the_api(api_factory):
         page = client.get(f"/jobs/{job_id}/dashboard")
     assert done["state"] == "succeeded", done["error"]
     assert done["step"] == TOY_JOB["iterations"] and done["summary"]
+    assert done["summary"]["warnings"] == []  # the toy budget holds the tiny policy's SFT responses
     assert [entry["step"] for entry in series] == list(range(1, TOY_JOB["iterations"] + 1))
     for entry in series:
         assert {"reward_mean", "kl_mean", "buffer_size"} <= set(entry), entry
