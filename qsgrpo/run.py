@@ -51,9 +51,9 @@ def budget_warnings(job: JobConfig, model_dir: Path) -> list[str]:
 
     A toy build's manifest (beside its `model/`) records the SFT responses' lengths. The SFT
     policy writes responses about that long, so a `search.max_tokens` below the longest of them
-    cuts some responses before their answer, and a cut response scores 0 (the toy job once ran
-    at 64 tokens against responses of 133-256: every reward and every gradient was 0). The job
-    still runs; its `clip_ratio` metric shows how many responses were cut."""
+    cuts some responses before their answer, and a cut response scores 0; below the shortest of
+    them every reward and every gradient is 0. The job still runs; its `clip_ratio` metric shows
+    how many responses were cut. Jobs that name their own `policy.model_path` get no check."""
     manifest_file = model_dir.parent / "manifest.json"
     if job.policy.model_path is not None or not manifest_file.exists():
         return []
