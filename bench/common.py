@@ -304,7 +304,7 @@ def pinned_policy(job, hard_path: str | Path, engine=None) -> dict[str, Any]:
     from qsgrpo.local import make_engine
     from qsgrpo.run import hard_samples, prepare_policy
 
-    model_dir, data_dir = prepare_policy(job)
+    model_dir, data_dir, _ = prepare_policy(job)
     own = engine is None
     engine = make_engine(job, str(model_dir)) if own else engine
     try:

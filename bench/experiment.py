@@ -460,7 +460,7 @@ def prepare(job, args, thresholds, work: Path) -> dict:
     from qsgrpo.local import make_engine
     from qsgrpo.run import prepare_policy
 
-    model_dir, _ = prepare_policy(job)
+    model_dir, _, _ = prepare_policy(job)
     engine = make_engine(job, str(model_dir))
     try:
         pinned = pinned_policy(job, work / "hard.jsonl", engine)

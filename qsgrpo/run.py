@@ -35,29 +35,28 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path | None]:
-    """(SFT model dir, data dir of the toy splits or None when the job names its own model).
-    `progress`: show the SFT bar when the toy policy has to be built (the first run only)."""
+def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path | None, dict | None]:
+    """(SFT model dir, data dir of the toy splits, the toy build's manifest); the last two are None
+    when the job names its own model. `progress`: show the SFT bar when the toy policy has to be
+    built (the first run only)."""
     if job.policy.model_path is not None:
-        return Path(job.policy.model_path), None
+        return Path(job.policy.model_path), None, None
     from policy.build import build
 
     built = build(job.policy.preset, job.policy.cache_dir, progress=progress)
-    return built.model_dir, built.splits["train"].parent
+    return built.model_dir, built.splits["train"].parent, built.manifest
 
 
-def budget_warnings(job: JobConfig, model_dir: Path) -> list[str]:
+def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:
     """What the job's settings get wrong about the policy it starts from, as sentences to log.
 
-    A toy build's manifest (beside its `model/`) records the SFT responses' lengths. The SFT
-    policy writes responses about that long, so a `search.max_tokens` below the longest of them
-    cuts some responses before their answer, and a cut response scores 0; below the shortest of
-    them every reward and every gradient is 0. The job still runs; its `clip_ratio` metric shows
-    how many responses were cut. Jobs that name their own `policy.model_path` get no check."""
-    manifest_file = model_dir.parent / "manifest.json"
-    if job.policy.model_path is not None or not manifest_file.exists():
-        return []
-    lengths = json.loads(manifest_file.read_text()).get("response_tokens")
+    A toy build's manifest (`prepare_policy`) records the SFT responses' lengths. The SFT policy
+    writes responses about that long, so a `search.max_tokens` below the longest of them cuts
+    some responses before their answer, and a cut response scores 0; below the shortest of them
+    every reward and every gradient is 0. The job still runs; its `clip_ratio` metric shows how
+    many responses were cut. Jobs that name their own `policy.model_path` have no manifest and
+    get no check."""
+    lengths = (manifest or {}).get("response_tokens")
     if not lengths or lengths["max"] <= job.search.max_tokens:
         return []
     return [f"search.max_tokens = {job.search.max_tokens} is below the longest SFT response of policy "
@@ -176,8 +175,8 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
     from policy.tokenizer import load_tokenizer
 
     seed_everything(job.seed)
-    model_dir, data_dir = prepare_policy(job, progress)
-    warnings = budget_warnings(job, model_dir)
+    model_dir, data_dir, manifest = prepare_policy(job, progress)
+    warnings = budget_warnings(job, manifest)
     for warning in warnings:
         log.warning("job %s: %s", job.name, warning)
     tokenizer = load_tokenizer(model_dir)
