@@ -19,12 +19,18 @@ log = logging.getLogger(__name__)
 
 
 def engine_config(job: JobConfig):
+    """The engine settings of `job` for an engine built in this process. The KV cache is sized by
+    `engine.kv_cache_gib` on CPU and by `engine.gpu_memory_utilization` where torch sees a GPU: vLLM
+    ignores the utilisation whenever it is given a byte size."""
+    import torch
+
     from actor.vllm_engine import EngineConfig
 
     e = job.engine
+    kv_cache_bytes = None if torch.cuda.is_available() else int(e.kv_cache_gib * (1 << 30))
     return EngineConfig(dtype=e.dtype, max_model_len=e.max_model_len, gpu_memory_utilization=e.gpu_memory_utilization,
                         tensor_parallel_size=e.tensor_parallel_size, enforce_eager=e.enforce_eager,
-                        kv_cache_memory_bytes=int(e.kv_cache_gib * (1 << 30)), seed=job.seed)
+                        kv_cache_memory_bytes=kv_cache_bytes, seed=job.seed)
 
 
 def apply_cpu_threads(job: JobConfig) -> None:
