@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Benchmark = Literal["navsim", "nuscenes"]
 
@@ -69,7 +69,7 @@ class OptimConfig(_Section):
 class BufferConfig(_Section):
     backend: Literal["memory", "redis"] = Field("memory", description="High-quality buffer store (SPEC 4).")
     url: str = Field("redis://127.0.0.1:6379/0", description="Redis URL when backend is redis.")
-    hq_threshold: float | None = Field(None, gt=0, le=10, description="delta_hq for the buffer and the search's early stop; unset uses the benchmark's (SPEC 1: 2.05 NAVSIM, 1.8 nuScenes).")
+    hq_threshold: float | None = Field(None, gt=0, le=10, description="delta_hq for the buffer and the search's early stop; unset uses the job's reward's (SPEC 1: 2.05 NAVSIM, 1.8 nuScenes).")
     namespace: str | None = Field(None, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$",
                                   description="Buffer namespace; unset uses the job name (the service uses the job id).")
 
@@ -128,15 +128,26 @@ class JobConfig(_Section):
             raise ValueError(f"unknown reward {value!r}; registered: {sorted(REWARDS)}")
         return value
 
+    @model_validator(mode="after")
+    def _reward_has_a_threshold(self) -> "JobConfig":
+        from driving.rewards import HQ_THRESHOLD
+
+        if self.buffer.hq_threshold is None and self.reward_name not in HQ_THRESHOLD:
+            raise ValueError(f"buffer.hq_threshold: reward {self.reward_name!r} has no SPEC 1 delta_hq "
+                             f"(only {sorted(HQ_THRESHOLD)} do); set buffer.hq_threshold")
+        return self
+
     @property
     def reward_name(self) -> str:
         return self.reward or self.benchmark
 
     @property
     def hq_threshold(self) -> float:
+        """delta_hq: `buffer.hq_threshold`, else SPEC 1's value for the reward the job trains on (a
+        threshold on that reward's scale, whichever benchmark picks the hard samples)."""
         from driving.rewards import HQ_THRESHOLD
 
-        return self.buffer.hq_threshold if self.buffer.hq_threshold is not None else HQ_THRESHOLD[self.benchmark]
+        return self.buffer.hq_threshold if self.buffer.hq_threshold is not None else HQ_THRESHOLD[self.reward_name]
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> JobConfig:
