@@ -15,7 +15,9 @@ errors keep FastAPI's 422 shape (`detail: [{loc, msg, type, input, ctx}]`), whic
 `json_safe` makes every error JSON-encodable first (found by tests/reliability/test_api_fuzz.py:
 FastAPI's default handler echoed a lone surrogate or a non-finite number from the body back in
 `input` and failed to encode it, a 500): strings that UTF-8 cannot encode keep their escapes,
-non-finite floats become the strings "nan"/"inf"/"-inf", long inputs are cut to `MAX_ECHO_CHARS`.
+non-finite floats become the strings "nan"/"inf"/"-inf", long inputs are cut to `MAX_ECHO_CHARS`
+and nesting below `MAX_ECHO_DEPTH` levels becomes "..." (a body nested 500 levels deep, about 1 KB,
+ran out of recursion while its 422 was encoded: a 500).
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ from services.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
 MAX_ECHO_CHARS = 200
+MAX_ECHO_DEPTH = 8
 
 
 class BodySizeLimit:
@@ -116,22 +119,27 @@ def _error(status: int) -> Callable:
     return handler
 
 
-def json_safe(value: Any) -> Any:
-    """`value` (already `jsonable_encoder`-ed) with every string UTF-8-encodable and every float finite."""
+def json_safe(value: Any, depth: int = 0) -> Any:
+    """`value` with every string UTF-8-encodable and cut to `MAX_ECHO_CHARS`, every float finite, and
+    dicts and lists nested deeper than `MAX_ECHO_DEPTH` replaced by "..."; other types pass as they are."""
     if isinstance(value, str):
         text = value.encode("utf-8", "backslashreplace").decode("utf-8")
         return text if len(text) <= MAX_ECHO_CHARS else text[:MAX_ECHO_CHARS] + "..."
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
+    if isinstance(value, (dict, list, tuple)) and depth >= MAX_ECHO_DEPTH:
+        return "..."
     if isinstance(value, dict):
-        return {json_safe(str(k)): json_safe(v) for k, v in value.items()}
+        return {json_safe(str(k)): json_safe(v, depth + 1) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
+        return [json_safe(v, depth + 1) for v in value]
     return value
 
 
 async def _invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
-    errors = [json_safe(jsonable_encoder(e)) for e in exc.errors()]
+    # Cut first (the body's input may be nested too deep to encode), encode what is not JSON (ctx
+    # exceptions), then make the encoder's own strings safe.
+    errors = [json_safe(jsonable_encoder(json_safe(e))) for e in exc.errors()]
     return JSONResponse({"detail": errors}, status_code=422)
 
 

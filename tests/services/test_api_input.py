@@ -51,6 +51,20 @@ def test_invalid_json_and_wrong_top_level_type_are_422(live):
     assert _locs(listed) == [("body",)]
 
 
+def test_deeply_nested_bodies_are_422_with_their_echo_cut(live):
+    with live.client() as client:
+        for field, depth in (("foo", 600), ("search", 900)):  # 1-2 KB; each a 500 before
+            body = "[" * depth + "1" + "]" * depth
+            reply = client.post("/jobs", content=f'{{"{field}": {body}}}'.encode(),
+                                headers={"Content-Type": "application/json"})
+            [error] = _errors(reply)
+            assert tuple(error["loc"]) == ("body", field)
+            echo, levels = error["input"], 0
+            while isinstance(echo, list):
+                echo, levels = echo[0], levels + 1
+            assert echo == "..." and levels < 10
+
+
 def test_paths_outside_the_data_root_are_422(live, tmp_path):
     outside = tmp_path / "outside"
     outside.mkdir()
