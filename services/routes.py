@@ -89,7 +89,7 @@ def create_job(config: JobConfig, settings: SettingsDep, jobs: JobsDep) -> JobCr
 
 @jobs_router.get("", response_model=JobList)
 def list_jobs(jobs: JobsDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-              offset: Annotated[int, Query(ge=0)] = 0) -> JobList:
+              offset: Annotated[int, Query(ge=0, le=10**9)] = 0) -> JobList:  # Redis indexes are int64
     return JobList(jobs=[JobSummary.of(r) for r in jobs.list(limit, offset)])
 
 

@@ -65,6 +65,12 @@ def test_deeply_nested_bodies_are_422_with_their_echo_cut(live):
             assert echo == "..." and levels < 10
 
 
+def test_list_offsets_beyond_any_registry_are_422_and_the_largest_allowed_is_an_empty_page(live):
+    with live.client() as client:
+        assert _locs(client.get("/jobs", params={"offset": 10**20})) == [("query", "offset")]  # a 500 before
+        assert client.get("/jobs", params={"offset": 10**9}).json() == {"jobs": []}
+
+
 def test_paths_outside_the_data_root_are_422(live, tmp_path):
     outside = tmp_path / "outside"
     outside.mkdir()
