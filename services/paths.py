@@ -10,7 +10,9 @@ the route can answer 422 naming the field. Rules:
   with `~`, holding a NUL or a lone surrogate (not encodable for the file system), longer than
   `MAX_PATH_CHARS` or with a component over 255 bytes is refused the same way, with a reason.
 - `out_dir` left unset becomes `jobs/<job id>`, so two jobs never share checkpoints by accident
-  (the config's default `runs/toy-qs-grpo` is meant for the one-process CLI).
+  (the config's default `runs/toy-qs-grpo` is meant for the one-process CLI). A body's `out_dir`
+  may not be the data root, `jobs/` or another job's `jobs/<id>`: a fresh job clears its
+  `out_dir`'s checkpoints and metrics, so it would have wiped that job's.
 - `buffer.url` may not be chosen by the body: a job's Redis buffer uses the service's own Redis
   (the driver fills it in from its settings), so a body cannot make the service dial elsewhere.
 - every number must be finite: `JobConfig` accepts `Infinity`/`NaN` in float fields without an
@@ -69,6 +71,15 @@ def inside(root: Path, value: str) -> Path | None:
     return resolved if resolved == root or resolved.is_relative_to(root) else None
 
 
+def own_out_dir(root: Path, out_dir: Path, job_id: str) -> bool:
+    """Whether job `job_id` may write `out_dir` (resolved): not the data root, `jobs/` or another
+    job's `jobs/<id>` (or anything inside one)."""
+    jobs = root / "jobs"
+    if out_dir in (root, jobs):
+        return False
+    return not out_dir.is_relative_to(jobs) or out_dir.is_relative_to(jobs / job_id)
+
+
 def nonfinite_numbers(data: Any, loc: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], float]]:
     """(location, value) of every NaN or infinite float in a nested dict/list."""
     if isinstance(data, float) and not math.isfinite(data):
@@ -103,6 +114,9 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
             errors.append(_error(loc, problem[1], problem[0], value))
         elif resolved is None:
             errors.append(_error(loc, f"path must lie inside the data root {root}", "path_outside_data_root", value))
+        elif loc == ("out_dir",) and not own_out_dir(root, resolved, job_id):
+            errors.append(_error(loc, f"out_dir may not be the data root, {root / 'jobs'} or another job's directory "
+                                      "there (a new job clears its out_dir's checkpoints)", "out_dir_not_own", value))
         else:
             parent[loc[-1]] = str(resolved)
     if "url" in config.buffer.model_fields_set and config.buffer.url != BufferConfig().url:

@@ -41,3 +41,15 @@ def test_buffer_url_cannot_be_chosen_by_the_body(tmp_path):
     assert [e["loc"] for e in errors] == [["body", "buffer", "url"]]
     _, errors = confine_job_config(JobConfig.model_validate({"buffer": {"backend": "redis"}}), tmp_path, "x")
     assert errors == []
+
+
+def test_out_dir_may_not_be_the_root_the_jobs_folder_or_another_jobs_directory(tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    for value in ("", ".", "jobs", "jobs/", "jobs/other1234567", "jobs/other1234567/sub", "runs/../jobs/other1234567",
+                  str(root)):
+        _, errors = confine_job_config(JobConfig(out_dir=value), root, "mine12345678")
+        assert [(e["loc"], e["type"]) for e in errors] == [(["body", "out_dir"], "out_dir_not_own")], value
+    for value in ("jobs/mine12345678", "jobs/mine12345678/rerun", "runs/mine", "jobsx"):
+        confined, errors = confine_job_config(JobConfig(out_dir=value), root, "mine12345678")
+        assert errors == [] and confined.out_dir == str(root / value), value
