@@ -227,9 +227,11 @@ class JobService:
         record = self.get(job_id)
         if record.state not in RESUMABLE_STATES:
             raise JobConflict(f"job {job_id} is {record.state}; only failed or cancelled jobs resume")
+        # The old submission id goes in the same step: until _launch records the new one, a concurrent
+        # refresh would otherwise see the old, finished driver and fail the job it just requeued.
         requeued = self.registry.transition(
             job_id, list(RESUMABLE_STATES), "queued", cancel_requested=False, error=None,
-            summary=None, finished_at=None, started_at=None, driver_pid=None)
+            summary=None, finished_at=None, started_at=None, driver_pid=None, submission_id=None)
         if not requeued:
             raise JobConflict(f"job {job_id} changed state; try again")
         return self._launch(record, attempt=record.attempts + 1, resume=True)

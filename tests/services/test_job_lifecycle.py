@@ -90,3 +90,19 @@ def test_unknown_driver_status_leaves_the_record_alone(service):
     job = _submit(service)
     service.launcher.status_of.clear()  # e.g. the cluster is unreachable
     assert service.get(job.id).state == "queued"
+
+
+def test_a_read_between_requeue_and_relaunch_does_not_fail_the_resumed_job(service):
+    job = _submit(service, "racy")
+    service.registry.transition(job.id, ["queued"], "running")
+    service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "exit code -9")
+    assert service.get(job.id).state == "failed"
+    record_launch = service.registry.update
+
+    def update_after_a_concurrent_get(job_id, **fields):  # a GET /jobs/{id} lands in the gap
+        service.get(job_id)
+        record_launch(job_id, **fields)
+
+    service.registry.update = update_after_a_concurrent_get
+    resumed = service.resume(job.id)
+    assert (resumed.state, resumed.submission_id, resumed.error) == ("queued", f"qsgrpo-racy-{job.id}-2", None)
