@@ -11,7 +11,9 @@
   `qsgrpo-<name>-<job id>-<attempt>`.
 - refresh: a job the registry calls active whose driver the launcher reports finished (killed,
   crashed before recording a result) is marked `failed` (or `cancelled` if a cancel was asked for),
-  so a dead driver never leaves a job `running` forever.
+  so a dead driver never leaves a job `running` forever. So is a `running` job whose submission
+  the cluster has no record of (`UNKNOWN`: a restarted Ray head forgets its jobs, and the drivers
+  ran on it); a `queued` one is left alone, since its submission may still be on its way.
 
 Launchers (the `Launcher` protocol): `RayJobLauncher` (default) submits through Ray job submission
 to the cluster's dashboard address; `SubprocessLauncher` runs the driver as a local child process
@@ -48,9 +50,12 @@ class LaunchError(Exception):
 
 @dataclass(frozen=True)
 class DriverStatus:
-    state: str  # PENDING / RUNNING / SUCCEEDED / FAILED / STOPPED (Ray's job states)
+    state: str  # PENDING / RUNNING / SUCCEEDED / FAILED / STOPPED (Ray's job states), or UNKNOWN
     terminal: bool
     message: str = ""
+
+
+UNKNOWN = "UNKNOWN"  # the cluster answered and has no record of the submission
 
 
 class Launcher(Protocol):
@@ -108,8 +113,11 @@ class RayJobLauncher:
     def status(self, submission_id: str) -> DriverStatus | None:
         try:
             info = self._jobs().get_job_info(submission_id)
-        except Exception as exc:  # cluster unreachable or job unknown: cannot tell
-            log.warning("Ray job status for %s unavailable: %s", submission_id, exc)
+        except Exception as exc:
+            if isinstance(exc, RuntimeError) and "status code 404" in str(exc):  # the SDK's "does not exist"
+                return DriverStatus(UNKNOWN, False, f"the Ray cluster at {self._address} has no record of "
+                                                    f"submission {submission_id} (was its head restarted?)")
+            log.warning("Ray job status for %s unavailable: %s", submission_id, exc)  # unreachable: cannot tell
             self._client = None
             return None
         return DriverStatus(str(info.status.value), info.status.is_terminal(), info.message or "")
@@ -198,7 +206,8 @@ class JobService:
         if record.state not in ACTIVE_STATES or record.submission_id is None:
             return record
         status = self.launcher.status(record.submission_id)
-        if status is None or not status.terminal:
+        lost = status is not None and status.state == UNKNOWN and record.state == "running"
+        if status is None or not (status.terminal or lost):
             return record
         fields = {"finished_at": time.time()}
         if record.cancel_requested:

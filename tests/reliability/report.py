@@ -27,12 +27,14 @@ SCENARIOS = [  # (test file, what it proves)
     ("test_driver_crash.py", "Job driver SIGKILLed mid-run, resumed through POST /jobs/{id}/resume"),
     ("test_actor_death.py", "Rollout actor SIGKILLed mid-iteration during a whole training loop"),
     ("test_ray_resume.py", "Ray job (rollout + learner actors) stopped, its actors killed, resumed; an actor SIGKILLed after"),
+    ("test_ray_head_restart.py", "Ray head and the job's driver SIGKILLed, a new head started, the job resumed on it"),
     ("test_buffer_load.py", "8 processes x 5,000 compare-and-set writes on 100 keys"),
     ("test_api_fuzz.py", "schemathesis against the API's own OpenAPI schema, live uvicorn + Redis"),
     ("test_output_fuzz.py", "Adversarial model output through parsing, scoring, grouping, the learner"),
     ("test_security.py", "Auth on every route, bind addresses, compose secrets, no pickle, confined paths"),
 ]
-FAULT_KEYS = ("redis_kills_survived", "driver_crashes_survived", "actor_deaths_survived", "job_stops_resumed")
+FAULT_KEYS = ("redis_kills_survived", "driver_crashes_survived", "actor_deaths_survived", "job_stops_resumed",
+              "ray_head_losses_survived")
 
 
 def run_pytest(out: Path, fast: bool) -> int:
@@ -95,7 +97,7 @@ def render(counts: dict, figures: dict, seconds: float, fast: bool) -> str:
         "",
         "| figure | value |",
         "|---|---|",
-        f"| faults injected and survived (Redis kills, driver crashes, actor deaths, job stops) | {faults} |",
+        f"| faults injected and survived (Redis kills, driver crashes, actor deaths, job stops, Ray head losses) | {faults} |",
         f"| buffer compare-and-set writes/s (8 processes, real redis-server) | {load.get('writes_per_s', 'not run')} |",
         f"| API requests tried by the fuzzer | {fuzz.get('requests', 'not run')} |",
         f"| 5xx responses seen | {fuzz.get('five_xx', 'not run')} |",

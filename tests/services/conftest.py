@@ -57,15 +57,19 @@ def local_ray(request):
     ray.shutdown()
 
 
+def head_env(token: str) -> dict[str, str]:
+    """The environment of a test Ray head: token auth, fast metrics, no drain, fake-training pace."""
+    return {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token, "FAKE_TRAINING_ITER_S": str(FAKE_ITER_S),
+            "RAY_metrics_report_interval_ms": "1000", "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0",
+            "OMP_NUM_THREADS": "1"}
+
+
 @pytest.fixture(scope="session")
 def ray_head():
     temp = Path(tempfile.mkdtemp(prefix="qsr", dir="/tmp"))  # short: Ray's socket paths are length-limited
     token = secrets.token_hex(16)
-    env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token, "FAKE_TRAINING_ITER_S": str(FAKE_ITER_S),
-           "RAY_metrics_report_interval_ms": "1000", "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0",
-           "OMP_NUM_THREADS": "1"}
     log = temp / "ray-head.log"
-    child = start_ray_head(free_port(), free_port(), env, log, temp_dir=temp / "r", num_cpus=2)
+    child = start_ray_head(free_port(), free_port(), head_env(token), log, temp_dir=temp / "r", num_cpus=2)
     try:
         yield RayHead(child, token, log)
     finally:
@@ -116,13 +120,14 @@ def api_factory(request, redis_server, tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("api")
     started: list[Api] = []
 
-    def make(training_entry: str = FAKE_ENTRY, ray: bool = True, **settings: str) -> Api:
-        """An API on the session's Ray head, or (ray=False) on a Ray address where nothing listens."""
+    def make(training_entry: str = FAKE_ENTRY, ray: bool = True, head: RayHead | None = None, **settings: str) -> Api:
+        """An API on `head` (default: the session's Ray head), or (ray=False) on a Ray address where
+        nothing listens."""
         data_root = tmp_path / f"data{len(started)}"
         data_root.mkdir()
         token = secrets.token_urlsafe(16)
         if ray:
-            head = request.getfixturevalue("ray_head")
+            head = head or request.getfixturevalue("ray_head")
             ray_env, ray_address = head.env(), head.address
         else:
             ray_env, ray_address = dict(os.environ), f"http://127.0.0.1:{free_port()}"

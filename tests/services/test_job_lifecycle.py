@@ -106,3 +106,16 @@ def test_a_read_between_requeue_and_relaunch_does_not_fail_the_resumed_job(servi
     service.registry.update = update_after_a_concurrent_get
     resumed = service.resume(job.id)
     assert (resumed.state, resumed.submission_id, resumed.error) == ("queued", f"qsgrpo-racy-{job.id}-2", None)
+
+
+def test_a_submission_the_cluster_has_no_record_of_fails_a_running_job_but_not_a_queued_one(service):
+    from services.launcher import UNKNOWN
+
+    queued, running = _submit(service, "waiting"), _submit(service, "orphan")
+    service.registry.transition(running.id, ["queued"], "running")
+    for job in (queued, running):  # e.g. a restarted Ray head; a queued job's submission may be in flight
+        service.launcher.status_of[job.submission_id] = DriverStatus(UNKNOWN, False, "no record of it")
+    assert service.get(queued.id).state == "queued"
+    failed = service.get(running.id)
+    assert (failed.state, failed.error) == ("failed", "driver ended (UNKNOWN) without recording a result: no record of it")
+    assert service.resume(running.id).state == "queued"
