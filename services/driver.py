@@ -2,7 +2,7 @@
 
 It reads the job's config from the registry, marks the job `running` (only if it is still
 `queued`: a job cancelled before its driver started is left alone), and calls the training entry
-(`QSGRPO_TRAINING_ENTRY`, default `qsgrpo.loop:run_training`) with callbacks that
+(`QSGRPO_TRAINING_ENTRY`, default `qsgrpo.run:run_training`) with callbacks that
 - `on_iteration(step, metrics)`: append the metrics to the registry and set one Ray Gauge per
   metric (`qsgrpo_<name>`, tagged with the job id and name; exported as `ray_qsgrpo_<name>` by the
   Ray metrics agent for the dashboard's Prometheus/Grafana), when running under Ray;

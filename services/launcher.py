@@ -79,6 +79,11 @@ def driver_env(settings: Settings) -> dict[str, str]:
     return {**{k: env[k] for k in keep}, "PYTHONPATH": pythonpath}
 
 
+def subprocess_env(env: dict[str, str]) -> dict[str, str]:
+    """A local driver's environment: this process's, without the API token, plus `env`."""
+    return {**{k: v for k, v in os.environ.items() if k != "QSGRPO_API_TOKEN"}, **env}
+
+
 class RayJobLauncher:
     """Ray job submission: one Ray job per submission, entrypoint = the driver command."""
 
@@ -137,7 +142,7 @@ class SubprocessLauncher:
         with open(self._log_dir / f"{submission_id}.log", "ab") as out:
             try:
                 self._procs[submission_id] = subprocess.Popen(
-                    command, env={**os.environ, **self._env}, cwd=PROJECT_ROOT,
+                    command, env=subprocess_env(self._env), cwd=PROJECT_ROOT,
                     stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
             except OSError as exc:
                 raise LaunchError(f"could not start the driver: {exc}") from exc

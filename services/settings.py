@@ -15,7 +15,7 @@ pydantic model over `os.environ` rather than pydantic-settings, which is not a p
 | QSGRPO_RAY_ADDRESS      | http://127.0.0.1:8265      | Ray dashboard / job-submission address               |
 | QSGRPO_MAX_BODY_BYTES   | 65536                      | larger request bodies get 413 before parsing         |
 | QSGRPO_LAUNCHER         | ray                        | `ray` (job submission) or `subprocess` (no Ray)      |
-| QSGRPO_TRAINING_ENTRY   | qsgrpo.loop:run_training   | `module:function` the job driver runs                |
+| QSGRPO_TRAINING_ENTRY   | qsgrpo.run:run_training    | `module:function` the job driver runs                |
 
 `QSGRPO_TRAINING_ENTRY` is operator configuration (like the Ray address), never a job field: a job
 body cannot choose what code runs (issue 7). The Ray token is Ray's own `RAY_AUTH_TOKEN`.
@@ -33,7 +33,8 @@ ENV_PREFIX = "QSGRPO_"
 
 
 class Settings(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Errors never echo an input: the Redis URL holds a password and api_token is one.
+    model_config = ConfigDict(extra="forbid", frozen=True, hide_input_in_errors=True)
 
     redis_url: str = Field("redis://127.0.0.1:6379/0", description="Redis URL of the job registry.")
     redis_prefix: str = Field("qsgrpo", pattern=r"^[A-Za-z0-9_.:-]+$", description="Registry key namespace.")
@@ -55,6 +56,20 @@ class Settings(BaseModel):
     @classmethod
     def _empty_token_is_none(cls, value: object) -> object:
         return None if value in ("", None) else value
+
+    @field_validator("redis_url")
+    @classmethod
+    def _parsable_redis_url(cls, value: str) -> str:
+        """Checked when the settings are built (the API and the driver build them at start), not at the
+        first request: a password with `/`, `#` or `@` pasted into the URL unencoded made every route a 500."""
+        from redis.connection import parse_url
+
+        try:
+            parse_url(value)
+        except ValueError as exc:
+            raise ValueError(f"not a Redis URL redis-py can parse ({exc}); percent-encode '/', '#', '@' and ':' "
+                             "in its password, or use a hex password") from None
+        return value
 
     @field_validator("data_root")
     @classmethod

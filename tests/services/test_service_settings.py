@@ -1,6 +1,7 @@
 """Settings come from QSGRPO_* variables, lazily; defaults keep the API on loopback."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -42,3 +43,22 @@ def test_nothing_is_read_at_import_or_app_creation():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60,
                          cwd=Path(__file__).resolve().parents[2])
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+@pytest.mark.parametrize("url", ["redis://:ab/cd@redis:6379/0", "redis://:ab#cd@redis:6379/0", "http://redis:6379"])
+def test_an_unparsable_redis_url_is_refused_at_start_without_echoing_its_password(url):
+    with pytest.raises(ValidationError) as info:
+        Settings.from_env({"QSGRPO_REDIS_URL": url})
+    assert info.value.errors()[0]["loc"] == ("redis_url",)
+    assert "ab/cd" not in str(info.value) and "ab#cd" not in str(info.value) and url not in str(info.value)
+    assert Settings.from_env({"QSGRPO_REDIS_URL": "redis://:ab%2Fcd@redis:6379/0"}).redis_url.endswith("@redis:6379/0")
+
+
+def test_a_local_driver_gets_the_settings_it_needs_but_not_the_api_token(monkeypatch):
+    from services.launcher import driver_env, subprocess_env
+
+    monkeypatch.setenv("QSGRPO_API_TOKEN", "s3cret")
+    settings = Settings.from_env({"QSGRPO_API_TOKEN": "s3cret", "QSGRPO_REDIS_URL": "redis://127.0.0.1:7000/0"})
+    env = subprocess_env(driver_env(settings))
+    assert "s3cret" not in env.values() and env["QSGRPO_REDIS_URL"] == "redis://127.0.0.1:7000/0"
+    assert env["PATH"] == os.environ["PATH"]  # the rest of the environment is kept
