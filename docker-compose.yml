@@ -27,7 +27,7 @@ services:
       - --appendonly
       - "yes"
       - --appendfsync
-      - everysec
+      - always
       - --requirepass
       - ${REDIS_PASSWORD:?set REDIS_PASSWORD for the job registry and buffer}
     environment:

@@ -102,7 +102,7 @@ spec:
       containers:
         - name: redis
           image: redis:7.0-alpine
-          args: [redis-server, --appendonly, "yes", --appendfsync, everysec, --requirepass, $(REDIS_PASSWORD)]
+          args: [redis-server, --appendonly, "yes", --appendfsync, always, --requirepass, $(REDIS_PASSWORD)]
           env:
             - name: REDIS_PASSWORD
               valueFrom: {secretKeyRef: {name: qsgrpo-secrets, key: redis_password}}

@@ -131,13 +131,13 @@ def redis_ping(port: int, password: str | None) -> bool:
 
 
 def start_redis(data_dir: Path, port: int, password: str | None = None, timeout_s: float = 15.0) -> Child:
-    """redis-server on 127.0.0.1:`port`, AOF (`appendfsync everysec`) in `data_dir`."""
+    """redis-server on 127.0.0.1:`port`, AOF (`appendfsync always`: every acknowledged write survives a kill) in `data_dir`."""
     binary = shutil.which("redis-server")
     if binary is None:
         raise RuntimeError("redis-server not found (apt-get install redis-server)")
     data_dir.mkdir(parents=True, exist_ok=True)
     args = [binary, "--port", str(port), "--bind", "127.0.0.1", "--dir", str(data_dir), "--save", "",
-            "--appendonly", "yes", "--appendfsync", "everysec", "--daemonize", "no",
+            "--appendonly", "yes", "--appendfsync", "always", "--daemonize", "no",
             "--logfile", str(data_dir / "redis.log")]
     if password:
         args += ["--requirepass", password]

@@ -36,6 +36,11 @@ def test_every_service_is_gated_on_healthy_dependencies(compose):
 def test_redis_has_aof_and_a_required_password(compose):
     command = compose["services"]["redis"]["command"]
     assert command[command.index("--appendonly") + 1] == "yes"
+    assert command[command.index("--appendfsync") + 1] == "always"  # what tests/reliability kill-tests
+    redis_args = next(c["args"] for doc in yaml.safe_load_all((ROOT / "deploy" / "kuberay.yaml").read_text())
+                      if doc["kind"] == "StatefulSet" for c in doc["spec"]["template"]["spec"]["containers"]
+                      if c["name"] == "redis")
+    assert redis_args[redis_args.index("--appendfsync") + 1] == "always"
     assert command[command.index("--requirepass") + 1].startswith("${REDIS_PASSWORD:?")
     assert "${REDIS_PASSWORD:?" in compose["services"]["api"]["environment"]["QSGRPO_REDIS_URL"]
 

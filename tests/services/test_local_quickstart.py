@@ -14,7 +14,7 @@ from pathlib import Path
 
 import httpx
 
-from services.local import free_port
+from services.local import free_port, start_redis
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -83,3 +83,16 @@ def test_stop_all_shares_one_grace_period_then_kills_what_ignores_sigterm():
     assert all(not c.alive() for c in stubborn)
     assert all(c.proc.returncode == -signal.SIGKILL for c in stubborn)
     assert took < 3.0  # one shared second, not one per child
+
+
+def test_the_local_redis_syncs_every_write_to_its_aof(tmp_path):
+    import redis
+
+    child = start_redis(tmp_path / "redis", free_port(), password="pw")
+    try:
+        client = redis.Redis.from_url(child.url)
+        assert client.config_get("appendonly") == {"appendonly": "yes"}
+        assert client.config_get("appendfsync") == {"appendfsync": "always"}  # as tests/reliability kill-tests
+        client.close()
+    finally:
+        child.stop()
