@@ -37,6 +37,9 @@ def _job(args):
         for e in err.errors():
             print(f"config error at {'.'.join(str(p) for p in e['loc'])}: {e['msg']}", file=sys.stderr)
         raise SystemExit(2)
+    except (OSError, yaml.YAMLError, ValueError) as err:  # an unreadable or malformed file, a bad --set
+        print(f"config error: {err}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def main(argv: list[str] | None = None) -> None:

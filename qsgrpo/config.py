@@ -164,6 +164,8 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
 
 def _set_dotted(data: dict, dotted: str, value: object) -> None:
     *parents, leaf = dotted.split(".")
-    for part in parents:
+    for i, part in enumerate(parents):
         data = data.setdefault(part, {})
+        if not isinstance(data, dict):
+            raise ValueError(f"cannot set {dotted}: {'.'.join(parents[:i + 1])} is {data!r}, not a section")
     data[leaf] = value
