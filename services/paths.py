@@ -15,6 +15,10 @@ the route can answer 422 naming the field. Rules:
   `out_dir`'s checkpoints and metrics, so it would have wiped that job's.
 - `buffer.url` may not be chosen by the body: a job's Redis buffer uses the service's own Redis
   (the driver fills it in from its settings), so a body cannot make the service dial elsewhere.
+- `buffer.backend` left unset becomes `redis`: a service job's buffer lives in the service's Redis
+  (AOF), so a crashed driver, a lost buffer actor or a resumed job keeps the entries found so far;
+  the config's default `memory` (the one-process CLI, which has no Redis) lives and dies with the
+  driver. A body that sets `memory` gets it.
 - every number must be finite: `JobConfig` accepts `Infinity`/`NaN` in float fields without an
   upper bound (e.g. `optim.max_grad_norm`), which then failed to encode for the registry (a 500
   found by tests/reliability/test_api_fuzz.py); they are refused here, naming the field.
@@ -99,6 +103,8 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
     if "out_dir" not in config.model_fields_set:
         data["out_dir"] = f"jobs/{job_id}"
     data["buffer"]["namespace"] = f"job-{job_id}"  # job names need not be unique; ids are
+    if "backend" not in config.buffer.model_fields_set:
+        data["buffer"]["backend"] = "redis"
     errors = [_error(loc, "number must be finite", "finite_number", str(value))
               for loc, value in nonfinite_numbers(data)]
     for loc in PATH_FIELDS:

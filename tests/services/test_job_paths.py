@@ -53,3 +53,10 @@ def test_out_dir_may_not_be_the_root_the_jobs_folder_or_another_jobs_directory(t
     for value in ("jobs/mine12345678", "jobs/mine12345678/rerun", "runs/mine", "jobsx"):
         confined, errors = confine_job_config(JobConfig(out_dir=value), root, "mine12345678")
         assert errors == [] and confined.out_dir == str(root / value), value
+
+
+def test_a_service_jobs_buffer_is_the_services_redis_unless_the_body_says_memory(tmp_path):
+    confined, _ = confine_job_config(JobConfig(), tmp_path, "x")
+    assert (confined.buffer.backend, confined.buffer.namespace) == ("redis", "job-x")
+    confined, _ = confine_job_config(JobConfig.model_validate({"buffer": {"backend": "memory"}}), tmp_path, "x")
+    assert confined.buffer.backend == "memory"
