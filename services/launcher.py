@@ -26,6 +26,7 @@ import logging
 import os
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,12 +86,21 @@ def subprocess_env(env: dict[str, str]) -> dict[str, str]:
 
 
 class RayJobLauncher:
-    """Ray job submission: one Ray job per submission, entrypoint = the driver command."""
+    """Ray job submission: one Ray job per submission, entrypoint = the driver command.
 
-    def __init__(self, address: str, env: dict[str, str]):
+    `status` is asked on every read of an active job, and Ray's job SDK sets no timeout on its
+    requests: a dashboard that hangs instead of refusing (a stopped head, a partitioned network)
+    would hold the API's worker threads. So a status call runs on a daemon thread of its own (one
+    that never blocks the process's exit) and counts as "cannot tell" (None) after
+    `status_timeout_s`; while `status_calls` earlier calls are still stuck, a new one is "cannot
+    tell" at once."""
+
+    def __init__(self, address: str, env: dict[str, str], status_timeout_s: float = 10.0, status_calls: int = 4):
         self._address = address
         self._env = env
         self._client = None
+        self._status_timeout_s = status_timeout_s
+        self._status_slots = threading.BoundedSemaphore(status_calls)
 
     def _jobs(self):
         # The client contacts the cluster when built; build it on first use (Ray may start later).
@@ -116,15 +126,37 @@ class RayJobLauncher:
         self._jobs().stop_job(submission_id)
 
     def status(self, submission_id: str) -> DriverStatus | None:
-        try:
-            info = self._jobs().get_job_info(submission_id)
-        except Exception as exc:
+        if not self._status_slots.acquire(blocking=False):
+            log.warning("Ray job status for %s unavailable: every status call to %s is still waiting",
+                        submission_id, self._address)
+            return None
+
+        answer: dict = {}
+        answered = threading.Event()
+
+        def ask() -> None:
+            try:
+                answer["info"] = self._jobs().get_job_info(submission_id)
+            except Exception as exc:
+                answer["error"] = exc
+            finally:
+                self._status_slots.release()
+                answered.set()
+
+        threading.Thread(target=ask, name="ray-job-status", daemon=True).start()
+        if not answered.wait(self._status_timeout_s):
+            log.warning("Ray job status for %s unavailable: %s did not answer in %.0f s", submission_id,
+                        self._address, self._status_timeout_s)
+            return None
+        exc = answer.get("error")
+        if exc is not None:
             if isinstance(exc, RuntimeError) and "status code 404" in str(exc):  # the SDK's "does not exist"
                 return DriverStatus(UNKNOWN, False, f"the Ray cluster at {self._address} has no record of "
                                                     f"submission {submission_id} (was its head restarted?)")
             log.warning("Ray job status for %s unavailable: %s", submission_id, exc)  # unreachable: cannot tell
             self._client = None
             return None
+        info = answer["info"]
         return DriverStatus(str(info.status.value), info.status.is_terminal(), info.message or "")
 
 
