@@ -16,14 +16,17 @@
   ran on it); a `queued` one is left alone, since its submission may still be on its way.
 
 Launchers (the `Launcher` protocol): `RayJobLauncher` (default) submits through Ray job submission
-to the cluster's dashboard address; `SubprocessLauncher` runs the driver as a local child process
-where no Ray cluster exists (it only knows drivers it started itself). The driver's environment
+to the cluster's dashboard address; `SubprocessLauncher` runs the driver as a local process where
+no Ray cluster exists. A driver runs in a session of its own and outlives an API restart; the
+restarted API finds it by the pid the driver recorded (`driver_pid`), so a driver that died
+meanwhile fails its job (`UNKNOWN`) and one still running can be force-stopped. The driver's environment
 carries the registry URL, prefix, data root and training entry, never the API token.
 """
 from __future__ import annotations
 
 import logging
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -60,11 +63,13 @@ UNKNOWN = "UNKNOWN"  # the cluster answered and has no record of the submission
 
 
 class Launcher(Protocol):
+    """`driver_pid`: the pid the job's driver recorded when it started (None before)."""
+
     def submit(self, job_id: str, submission_id: str, *, resume: bool, name: str) -> None: ...
 
-    def stop(self, submission_id: str) -> None: ...
+    def stop(self, submission_id: str, driver_pid: int | None = None) -> None: ...
 
-    def status(self, submission_id: str) -> DriverStatus | None:
+    def status(self, submission_id: str, driver_pid: int | None = None) -> DriverStatus | None:
         """The driver's state, or None where the launcher cannot tell."""
 
 
@@ -122,10 +127,10 @@ class RayJobLauncher:
             self._client = None
             raise LaunchError(f"Ray job submission to {self._address} failed: {exc}") from exc
 
-    def stop(self, submission_id: str) -> None:
+    def stop(self, submission_id: str, driver_pid: int | None = None) -> None:  # the pid is a Ray node's
         self._jobs().stop_job(submission_id)
 
-    def status(self, submission_id: str) -> DriverStatus | None:
+    def status(self, submission_id: str, driver_pid: int | None = None) -> DriverStatus | None:
         if not self._status_slots.acquire(blocking=False):
             log.warning("Ray job status for %s unavailable: every status call to %s is still waiting",
                         submission_id, self._address)
@@ -160,6 +165,24 @@ class RayJobLauncher:
         return DriverStatus(str(info.status.value), info.status.is_terminal(), info.message or "")
 
 
+def is_driver(pid: int) -> bool:
+    """Whether `pid` is a live job driver (`services.driver`) on this machine; a zombie is not."""
+    try:
+        return b"services.driver" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except FileNotFoundError:
+        if Path("/proc/self").exists():
+            return False
+    except OSError:
+        return False
+    try:  # no /proc (not Linux): liveness only
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
 class SubprocessLauncher:
     """The driver as a child process of this one (no Ray); logs go to `log_dir/<submission>.log`."""
 
@@ -179,15 +202,23 @@ class SubprocessLauncher:
             except OSError as exc:
                 raise LaunchError(f"could not start the driver: {exc}") from exc
 
-    def stop(self, submission_id: str) -> None:
+    def stop(self, submission_id: str, driver_pid: int | None = None) -> None:
         proc = self._procs.get(submission_id)
-        if proc is not None and proc.poll() is None:
-            proc.terminate()
+        if proc is not None:
+            if proc.poll() is None:
+                proc.terminate()
+        elif driver_pid is not None and is_driver(driver_pid):  # started by an earlier API process
+            os.kill(driver_pid, signal.SIGTERM)
 
-    def status(self, submission_id: str) -> DriverStatus | None:
+    def status(self, submission_id: str, driver_pid: int | None = None) -> DriverStatus | None:
         proc = self._procs.get(submission_id)
-        if proc is None:
-            return None
+        if proc is None:  # not started by this process: an earlier API process's driver, if it recorded a pid
+            if driver_pid is None:
+                return None
+            if is_driver(driver_pid):
+                return DriverStatus("RUNNING", False)
+            return DriverStatus(UNKNOWN, False, f"driver process {driver_pid}, started before this API process, "
+                                                "is gone")
         code = proc.poll()
         if code is None:
             return DriverStatus("RUNNING", False)
@@ -242,7 +273,7 @@ class JobService:
         """Reconcile an active record with its driver: a finished driver cannot still be running."""
         if record.state not in ACTIVE_STATES or record.submission_id is None:
             return record
-        status = self.launcher.status(record.submission_id)
+        status = self.launcher.status(record.submission_id, driver_pid=record.driver_pid)
         lost = status is not None and status.state == UNKNOWN and record.state == "running"
         if status is None or not (status.terminal or lost):
             return record
@@ -262,7 +293,7 @@ class JobService:
         self.registry.request_cancel(job_id)
         if record.submission_id is not None and (record.state == "queued" or force):
             try:
-                self.launcher.stop(record.submission_id)
+                self.launcher.stop(record.submission_id, driver_pid=record.driver_pid)
             except Exception as exc:  # the flag still stops it at the next iteration
                 log.warning("could not stop %s: %s", record.submission_id, exc)
         if record.state == "queued":

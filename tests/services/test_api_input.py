@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import time
 
 import pytest
 
@@ -168,3 +170,36 @@ def test_subprocess_launcher_runs_and_cancels_jobs_without_ray(api_factory):
     assert [e["step"] for e in series] == [1, 2, 3] and done["submission_id"] == f"qsgrpo-no-ray-{done_id}-1"
     assert cancelled["state"] == "cancelled" and cancelled["step"] < 500
     assert (local.data_root / "logs" / f"{done['submission_id']}.log").exists()
+
+
+def test_subprocess_drivers_outlive_an_api_restart_and_are_still_tracked_by_their_pid(api_factory):
+    local = api_factory(ray=False, QSGRPO_LAUNCHER="subprocess")
+    with local.client() as client:
+        doomed = client.post("/jobs", json={"name": "orphan", "iterations": 500}).json()["id"]
+        stopped = client.post("/jobs", json={"name": "orphan-stop", "iterations": 500}).json()["id"]
+        pids = {j: local.wait_for_state(client, j, {"running"}, timeout_s=60)["driver_pid"] for j in (doomed, stopped)}
+    local.restart()  # SIGKILL uvicorn; the drivers run in sessions of their own and go on
+    try:
+        with local.client() as client:
+            step = client.get(f"/jobs/{doomed}").json()["step"]
+            deadline = time.monotonic() + 30
+            while (seen := client.get(f"/jobs/{doomed}").json())["step"] <= step:
+                assert seen["state"] == "running" and time.monotonic() < deadline, seen
+                time.sleep(0.2)
+            os.kill(pids[doomed], signal.SIGKILL)
+            failed = local.wait_for_state(client, doomed, {"failed"}, timeout_s=30)
+            assert f"driver process {pids[doomed]}, started before this API process, is gone" in failed["error"]
+            assert client.post(f"/jobs/{stopped}/cancel", params={"force": "true"}).status_code == 200
+            cancelled = local.wait_for_state(client, stopped, {"cancelled"}, timeout_s=30)  # SIGTERM by its pid
+            assert client.post(f"/jobs/{doomed}/resume").status_code == 200
+            resumed = local.wait_for_state(client, doomed, {"running"}, timeout_s=60)
+            pids["resumed"] = resumed["driver_pid"]
+            client.post(f"/jobs/{doomed}/cancel", params={"force": "true"})
+            local.wait_for_state(client, doomed, {"cancelled"}, timeout_s=30)
+    finally:  # no driver outlives the test
+        for pid in pids.values():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    assert cancelled["step"] < 500 and resumed["attempts"] == 2

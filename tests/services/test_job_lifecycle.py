@@ -25,11 +25,11 @@ class ScriptedLauncher:
         self.submitted.append((job_id, submission_id, resume))
         self.status_of[submission_id] = DriverStatus("PENDING", False)
 
-    def stop(self, submission_id):
+    def stop(self, submission_id, driver_pid=None):
         self.stopped.append(submission_id)
         self.status_of[submission_id] = DriverStatus("STOPPED", True, "stopped")
 
-    def status(self, submission_id):
+    def status(self, submission_id, driver_pid=None):
         return self.status_of.get(submission_id)
 
 
