@@ -66,9 +66,9 @@ class Settings(BaseModel):
 
         try:
             parse_url(value)
-        except ValueError as exc:
-            raise ValueError(f"not a Redis URL redis-py can parse ({exc}); percent-encode '/', '#', '@' and ':' "
-                             "in its password, or use a hex password") from None
+        except ValueError:  # its message can quote a piece of the password (a "port" cut from it)
+            raise ValueError("not a Redis URL redis-py can parse (redis://, rediss:// or unix://); percent-encode "
+                             "'/', '#', '@' and ':' in its password, or use a hex password") from None
         return value
 
     @field_validator("data_root")

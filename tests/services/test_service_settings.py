@@ -45,12 +45,13 @@ def test_nothing_is_read_at_import_or_app_creation():
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
 
-@pytest.mark.parametrize("url", ["redis://:ab/cd@redis:6379/0", "redis://:ab#cd@redis:6379/0", "http://redis:6379"])
+@pytest.mark.parametrize("url", ["redis://:pw9/cd@redis:6379/0", "redis://:pw9#cd@redis:6379/0", "http://redis:6379"])
 def test_an_unparsable_redis_url_is_refused_at_start_without_echoing_its_password(url):
     with pytest.raises(ValidationError) as info:
         Settings.from_env({"QSGRPO_REDIS_URL": url})
     assert info.value.errors()[0]["loc"] == ("redis_url",)
-    assert "ab/cd" not in str(info.value) and "ab#cd" not in str(info.value) and url not in str(info.value)
+    assert "pw9" not in str(info.value) and url not in str(info.value)  # not even the piece before the '/'
+    assert "percent-encode" in str(info.value)
     assert Settings.from_env({"QSGRPO_REDIS_URL": "redis://:ab%2Fcd@redis:6379/0"}).redis_url.endswith("@redis:6379/0")
 
 
