@@ -19,8 +19,8 @@ Launchers (the `Launcher` protocol): `RayJobLauncher` (default) submits through 
 to the cluster's dashboard address; `SubprocessLauncher` runs the driver as a local process where
 no Ray cluster exists. A driver runs in a session of its own and outlives an API restart; the
 restarted API finds it by the pid the driver recorded (`driver_pid`), so a driver that died
-meanwhile fails its job (`UNKNOWN`) and one still running can be force-stopped. The driver's environment
-carries the registry URL, prefix, data root and training entry, never the API token.
+meanwhile fails its job (`UNKNOWN`) and one still running can be force-stopped. The driver's
+environment carries the registry URL, prefix, data root and training entry, never the API token.
 """
 from __future__ import annotations
 
@@ -167,13 +167,11 @@ class RayJobLauncher:
 
 def is_driver(pid: int) -> bool:
     """Whether `pid` is a live job driver (`services.driver`) on this machine; a zombie is not."""
-    try:
-        return b"services.driver" in Path(f"/proc/{pid}/cmdline").read_bytes()
-    except FileNotFoundError:
-        if Path("/proc/self").exists():
+    if Path("/proc/self").exists():
+        try:
+            return b"services.driver" in Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:  # gone
             return False
-    except OSError:
-        return False
     try:  # no /proc (not Linux): liveness only
         os.kill(pid, 0)
     except ProcessLookupError:
