@@ -20,7 +20,6 @@ from __future__ import annotations
 import ast
 import json
 import os
-import shutil
 import subprocess
 import uuid
 from pathlib import Path
@@ -33,6 +32,7 @@ import yaml
 
 from qsgrpo.config import JobConfig
 from services.paths import PATH_FIELDS
+from tests.compose import COMPOSE, NO_COMPOSE
 from tests.reliability.helpers import REPO
 
 pytestmark = pytest.mark.timeout(300)
@@ -107,10 +107,10 @@ def test_ray_dashboard_is_loopback_and_needs_the_token(ray_head, figures):
     figures.update(ray_wildcard_listener_processes=wildcard, ray_dashboard_unauthenticated=401)
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
+@pytest.mark.skipif(COMPOSE is None, reason=NO_COMPOSE)
 def test_compose_renders_the_redis_password_and_refuses_missing_secrets():
     base = {k: v for k, v in os.environ.items() if k not in SECRETS}
-    command = ["docker-compose", "-f", str(REPO / "docker-compose.yml"), "config"]
+    command = [*COMPOSE, "-f", str(REPO / "docker-compose.yml"), "config"]
     rendered = subprocess.run(command, env={**base, **SECRETS}, capture_output=True, text=True, timeout=60)
     assert rendered.returncode == 0, rendered.stderr
     services = yaml.safe_load(rendered.stdout)["services"]

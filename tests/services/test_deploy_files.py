@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import pytest
 import yaml
 
 from services.local import TOY_JOB
+from tests.compose import COMPOSE, NO_COMPOSE
 
 ROOT = Path(__file__).resolve().parents[2]
 SECRETS = {"REDIS_PASSWORD": "r-secret", "RAY_AUTH_TOKEN": "ray-secret", "QSGRPO_API_TOKEN": "api-secret"}
@@ -66,11 +66,10 @@ def test_images_install_with_the_project_script_and_the_toy_job_file_matches():
     assert "RayCluster" in kinds and "Deployment" in kinds
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed "
-                    "(apt-get install -y docker-compose)")
+@pytest.mark.skipif(COMPOSE is None, reason=NO_COMPOSE)
 def test_docker_compose_validates_and_refuses_missing_secrets():
     base = {k: v for k, v in os.environ.items() if k not in SECRETS}
-    command = ["docker-compose", "-f", str(ROOT / "docker-compose.yml"), "config", "-q"]
+    command = [*COMPOSE, "-f", str(ROOT / "docker-compose.yml"), "config", "-q"]
     ok = subprocess.run(command, env={**base, **SECRETS}, capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0, ok.stderr
     for missing in SECRETS:
