@@ -1,9 +1,8 @@
 """The README's toy job end to end through the service: POST it, poll it to completion on the
-local Ray cluster with the real training loop (`qsgrpo.loop.run_training`), read its metrics
-series and its dashboard page."""
+local Ray cluster with the real training loop (`qsgrpo.run:run_training`, the service default),
+read its metrics series and its dashboard page."""
 from __future__ import annotations
 
-import importlib
 import math
 import os
 
@@ -16,19 +15,8 @@ from services.settings import Settings
 ENTRY = os.environ.get("QSGRPO_TEST_TRAINING_ENTRY", Settings().training_entry)
 
 
-def _require_entry() -> None:
-    module, _, attr = ENTRY.partition(":")
-    try:
-        found = hasattr(importlib.import_module(module), attr)
-    except ImportError as exc:
-        pytest.skip(f"{module} cannot be imported yet (the training loop): {exc}")
-    if not found:
-        pytest.skip(f"{ENTRY} does not exist yet (the training loop)")
-
-
 @pytest.mark.slow
 def test_toy_job_runs_to_completion_through_the_api(api_factory):
-    _require_entry()
     api = api_factory(training_entry=ENTRY)
     with api.client() as client:
         created = client.post("/jobs", json=TOY_JOB)
