@@ -11,6 +11,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import pytest
 
 from tests.services.fake_training import expected_metrics
 
@@ -80,14 +81,19 @@ def test_metrics_reach_ray_and_the_dashboard_page(api, ray_head):
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     html = page.text
     assert "cdn" not in html.lower() and "<script" not in html and html.count("<svg") == 4
-    for name in ("reward_mean", "reward_max", "kl_mean", "buffer_size"):
+    # A chart's series share one y scale: the reward chart's two, the buffer chart's two.
+    charts = {"reward_mean": ("reward_mean", "reward_max"), "reward_max": ("reward_mean", "reward_max"),
+              "kl_mean": ("kl_mean",), "buffer_size": ("buffer_size", "buffer_hits")}
+    for name, shared in charts.items():
         points = _polyline_points(html, name)
         assert len(points) == 5
-        xs, ys = [p[0] for p in points], [p[1] for p in points]
-        assert xs == sorted(xs) and len(set(xs)) == 5
-        values = [expected_metrics(s)[name] for s in range(1, 6)]  # increasing in every curve
-        assert ys == sorted(ys, reverse=True) and ys[0] > ys[-1]  # larger values drawn higher (smaller y)
-        assert values == sorted(values)
+        # Steps 1..5 evenly over the plot box's x in [64, 624]; each value at y = 188 - 160 * (v - lo) /
+        # (hi - lo) (box y in [28, 188], larger values higher), from the driver's own metrics.
+        values = [expected_metrics(s)[name] for s in range(1, 6)]
+        scale = [expected_metrics(s)[k] for s in range(1, 6) for k in shared]
+        lo, hi = min(scale), max(scale)
+        assert [p[0] for p in points] == [64.0, 204.0, 344.0, 484.0, 624.0]
+        assert [p[1] for p in points] == pytest.approx([188 - 160 * (v - lo) / (hi - lo) for v in values], abs=0.006)
 
     # The Ray metrics agent exports the driver's Gauges (tagged with the job id) in Prometheus format;
     # the driver waits one export interval before exiting, so the final value gets there too.
