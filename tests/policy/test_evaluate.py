@@ -65,9 +65,20 @@ def test_evaluate_json_matches_a_recomputation(evaluated):
 
 
 def test_evaluation_is_greedy(evaluated, toy_engine, toy_model_dir):
-    """The CLI's responses are the in-process engine's temperature-0 responses for the same samples."""
+    """The CLI's responses are greedy: they begin with the argmax continuation that plain transformers
+    forwards give (computed without vLLM), and equal the in-process engine's temperature-0 ones."""
+    from learner.model import load_policy
+    from policy.prompting import encode_prompt
+    from tests.actor.test_vllm_engine import hf_greedy
+
     payload, _, samples = evaluated
-    again = greedy_responses(toy_engine, load_tokenizer(toy_model_dir), samples)
+    tokenizer = load_tokenizer(toy_model_dir)
+    model = load_policy(toy_model_dir)
+    for sample, record in zip(samples[:2], payload["per_sample"][:2]):
+        ids, _ = hf_greedy(model, encode_prompt(tokenizer, sample), 24, tokenizer.eos_token_id)
+        expected = tokenizer.decode(ids, skip_special_tokens=False)
+        assert len(expected) > 20 and record["response"].startswith(expected), (expected, record["response"][:80])
+    again = greedy_responses(toy_engine, tokenizer, samples)
     assert again == [r["response"] for r in payload["per_sample"]]
 
 
