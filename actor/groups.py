@@ -76,6 +76,7 @@ class Group:
     topup_rounds: int = 0
     topup_responses: int = 0
     search: SearchStats | None = None
+    images: tuple[str, ...] = ()  # the frames the prompt was sampled with (a VLM policy's; else empty)
 
 
 @dataclass(frozen=True)
@@ -142,7 +143,7 @@ class _State:
         members = compose(self.pool(), self.extra, g)
         return Group(self.task.sample_id, tuple(self.task.prompt_ids), members, len(members) < g,
                      self.branch, self.event, self.written, self.topup_rounds, self.topup_responses,
-                     self.search)
+                     self.search, tuple(self.task.images))
 
 
 class _NoCache(_State):
@@ -251,5 +252,5 @@ def build_grpo_groups(engine: RolloutEngine, tasks: Sequence[SearchTask], config
     """Baseline `grpo`: G direct root rollouts per task in one call; nothing else (module docstring)."""
     outputs = _root_rollouts(engine, [(t, config.g) for t in tasks], config)
     return [Group(t.sample_id, tuple(t.prompt_ids), [member(r, "roll") for r in responses],
-                  len(responses) < config.g, "grpo", "none")
+                  len(responses) < config.g, "grpo", "none", images=tuple(t.images))
             for t, responses in zip(tasks, outputs)]

@@ -22,6 +22,8 @@ Contracts and settled points:
   gradient norm are not finite is skipped: gradients zeroed, no
   optimiser or scheduler step, counted in `steps_skipped`. The weights stay as they were.
 - A group carries the policy version of its rollouts; `update` refuses one from another version.
+- A VLM policy's groups carry their frames; its learner holds the processor and teacher-forces with
+  the frames (`collate_vlm`), so old, reference and new log-probs condition on what the engine saw.
 - `state()` holds model, optimiser, scheduler, step, version and the torch/python RNG states; the
   reference is not in it (it is the SFT policy, rebuilt from its source on resume).
 The learner knows nothing about engines, buffers, search or rewards beyond the numbers in a group.
@@ -37,7 +39,7 @@ from typing import Literal, Sequence
 import torch
 
 from learner.algos import group_advantages, merge_stats, policy_loss
-from learner.model import Batch, collate, continuation_logprobs, state_dict_for_engine
+from learner.model import Batch, collate, collate_vlm, continuation_logprobs, state_dict_for_engine
 
 
 class StaleGroupError(ValueError):
@@ -49,12 +51,15 @@ class TrainGroup:
     """One sample's group: G responses to one prompt with their rewards.
 
     `version`: the policy version that produced the rollouts' old log-probs (None: not checked).
+    `images`: the prompt's frames, one image placeholder each in `prompt_ids` (a VLM policy's; the
+    learner feeds them through its processor, as the engine did when it sampled).
     """
 
     prompt_ids: list[int]
     responses: list[list[int]]
     rewards: list[float]
     version: int | None = None
+    images: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not self.prompt_ids:
@@ -109,8 +114,10 @@ class Learner:
     """Policy, frozen reference, AdamW + schedule; see the module docstring for the contracts."""
 
     def __init__(self, policy: torch.nn.Module, reference: torch.nn.Module, pad_id: int,
-                 settings: LearnerSettings | None = None, version: int = 0):
+                 settings: LearnerSettings | None = None, version: int = 0, processor=None):
+        """`processor`: a VLM policy's processor (`learner.model.vlm_processor`), None for a text policy."""
         self.settings = s = settings or LearnerSettings()
+        self.processor = processor
         self.policy = policy.eval().requires_grad_(True)
         self.reference = reference.eval().requires_grad_(False)
         self.pad_id = pad_id
@@ -125,6 +132,11 @@ class Learner:
 
     def _batch(self, group: TrainGroup) -> Batch:
         prefixes = [group.prompt_ids] * len(group.responses)
+        if self.processor is not None:
+            frames = [list(group.images)] * len(group.responses)
+            return collate_vlm(self.processor, prefixes, group.responses, frames, self.pad_id).to(self.device)
+        if group.images:
+            raise ValueError("a group carries frames but the policy is text-only (no processor)")
         return collate(prefixes, group.responses, self.pad_id).to(self.device)
 
     @torch.no_grad()

@@ -144,6 +144,13 @@ def load_processor(path: str | os.PathLike):
     return AutoTokenizer.from_pretrained(path)
 
 
+def vlm_processor(path: str | os.PathLike):
+    """The processor the learner needs for a VLM checkpoint's frames; None for a text policy."""
+    from transformers import AutoConfig
+
+    return load_processor(path) if is_vlm_config(AutoConfig.from_pretrained(path)) else None
+
+
 def save_policy(model: torch.nn.Module, tokenizer, path: str | os.PathLike) -> None:
     """Write `model` (safetensors) and its tokenizer or processor in the standard HF layout."""
     os.makedirs(path, exist_ok=True)

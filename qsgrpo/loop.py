@@ -93,7 +93,7 @@ def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], t
 
 
 def to_train_group(group: Group):
-    """The learner's view of a group: prompt, response token ids, rewards, the pi_old version. Every
+    """The learner's view of a group: prompt, frames, response token ids, rewards, the pi_old version. Every
     member must carry the same version, so that the learner's stale-version check (SPEC 6) covers
     all of them (a cached tau* is re-scored under pi_old and carries it too)."""
     from learner.learner import StaleGroupError, TrainGroup
@@ -102,7 +102,7 @@ def to_train_group(group: Group):
     if len(versions) != 1:
         raise StaleGroupError(f"group of sample {group.sample_id} mixes pi_old versions {sorted(versions)}")
     return TrainGroup(prompt_ids=list(group.prompt_ids), responses=[list(m.token_ids) for m in group.members],
-                      rewards=[m.reward for m in group.members], version=versions.pop())
+                      rewards=[m.reward for m in group.members], version=versions.pop(), images=tuple(group.images))
 
 
 def resume_step(job: JobConfig, learner) -> int:

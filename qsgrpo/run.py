@@ -23,7 +23,7 @@ import torch
 from driving.datasets import load_jsonl, write_jsonl
 from driving.schema import Sample
 from qsgrpo.config import JobConfig
-from qsgrpo.local import LocalRollouts, learner_settings, make_buffer, make_engine
+from qsgrpo.local import LocalRollouts, build_learner, make_buffer, make_engine
 from qsgrpo.loop import resume_step, train
 
 log = logging.getLogger(__name__)
@@ -197,12 +197,8 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer):
         ensure_ray(job)
         return RayRollouts(job, str(model_dir)), RayLearner(job, str(model_dir))
     from actor.worker import RolloutWorker
-    from learner.learner import Learner
-    from learner.model import load_policy
-    from policy.tokenizer import special_ids
 
-    learner = Learner(load_policy(model_dir), load_policy(model_dir), special_ids(tokenizer)["pad"],
-                      learner_settings(job))
+    learner = build_learner(job, str(model_dir))
     return LocalRollouts(RolloutWorker(engine, make_buffer(job), tokenizer, job)), learner
 
 

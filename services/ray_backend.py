@@ -374,23 +374,12 @@ class RayRollouts:
 
 
 # ------------------------------------------------------------------------------------ the learner
-def build_learner(job: JobConfig, model_dir: str):
-    """The job's learner exactly as qsgrpo.run builds it: policy and reference from the SFT dir."""
-    from learner.learner import Learner
-    from learner.model import load_policy
-    from policy.tokenizer import load_tokenizer, special_ids
-    from qsgrpo.local import learner_settings
-
-    pad = special_ids(load_tokenizer(model_dir))["pad"]
-    return Learner(load_policy(model_dir), load_policy(model_dir), pad, learner_settings(job))
-
-
 @ray.remote
 class LearnerActor:
     """One `learner.learner.Learner` (policy, reference, optimiser) in its own Ray worker process."""
 
     def __init__(self, job: JobConfig, model_dir: str):
-        from qsgrpo.local import apply_cpu_threads
+        from qsgrpo.local import apply_cpu_threads, build_learner
         from qsgrpo.run import seed_everything
 
         apply_cpu_threads(job)

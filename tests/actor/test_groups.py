@@ -211,3 +211,19 @@ def test_misaligned_cache_entries_are_rejected():
         build_groups(engine, buffer, [task()], [entry], config())
     with pytest.raises(ValueError):
         build_groups(engine, buffer, [task()], [], config())
+
+
+def test_every_branch_keeps_the_tasks_frames_for_the_learner():
+    """A VLM policy's learner teacher-forces with the frames the engine sampled with (SPEC 0/6)."""
+    frames = ("f-1.5.png", "f-1.0.png", "f-0.5.png", "f0.png")
+    with_frames = SearchTask("x", P, reward_by_meta(REWARDS), frames)
+    engine = ScriptedEngine({**no_cache_script(), Q: [t(60)] * 4}, version=5)
+    buffer = RecordingBuffer(engine)
+    (searched,) = build_groups(engine, buffer, [with_frames], [None], config())
+    entry = cached_entry(buffer, 90, 2.0, units=[B], sample_id="y")
+    engine = ScriptedEngine({Q: [t(61, -0.1), t(62, -0.2), t(63, -0.3), t(64, -0.4)]}, version=5)
+    (cached,) = build_groups(engine, buffer, [SearchTask("y", Q, reward_by_meta(REWARDS), frames)], [entry], config())
+    (plain,) = build_grpo_groups(ScriptedEngine({P: [t(61)] * 4}, version=2), [with_frames], config().search)
+    assert (searched.branch, cached.branch, plain.branch) == ("no_cache", "cache", "grpo")
+    assert searched.images == cached.images == plain.images == frames
+    assert [r.images for c in engine.sample_calls for r in c] == [frames]  # the engine was sent the same frames

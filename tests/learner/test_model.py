@@ -126,33 +126,15 @@ def test_save_load_round_trip_and_engine_state_dict(model, tmp_path):
 def test_vlm_collate_expands_frames_and_matches_single_row_forward(tmp_path):
     """Qwen2-VL branch: one placeholder per frame becomes h*w/merge**2 tokens; padding changes nothing.
 
-    The model's full processor needs torchvision (absent on CPU), so only its image processor and
-    image token id — the two parts `collate_vlm` uses — are passed.
+    Only the processor's image part is used (tests/learner/tiny_vlm.py).
     """
-    from types import SimpleNamespace
-
-    import numpy as np
-    from PIL import Image
-    from transformers import Qwen2VLConfig, Qwen2VLForConditionalGeneration
-    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
-
     from learner.model import collate_vlm
+    from tests.learner.tiny_vlm import END as end, IMAGE as image, START as start, processor as vlm_processor
+    from tests.learner.tiny_vlm import tiny_qwen2_vl, write_frames
 
-    start, end, image = 93, 94, 95
-    config = Qwen2VLConfig(
-        text_config=dict(vocab_size=97, hidden_size=64, intermediate_size=64, num_hidden_layers=1,
-                         num_attention_heads=2, num_key_value_heads=2, initializer_range=0.3, pad_token_id=PAD,
-                         rope_parameters={"rope_type": "default", "mrope_section": [4, 6, 6], "rope_theta": 1e4}),
-        vision_config=dict(depth=1, embed_dim=32, hidden_size=64, num_heads=2, mlp_ratio=2),
-        image_token_id=image, video_token_id=96, vision_start_token_id=start, vision_end_token_id=end)
-    torch.manual_seed(0)
-    vlm = Qwen2VLForConditionalGeneration(config).eval()
-    rng = np.random.default_rng(0)
-    paths = []
-    for i in range(2):  # 56 x 84 pixels = 4 x 6 patches of 14 -> 24 / merge 2**2 = 6 tokens per frame
-        paths.append(tmp_path / f"frame{i}.png")
-        Image.fromarray(rng.integers(0, 255, (56, 84, 3), dtype=np.uint8)).save(paths[-1])
-    processor = SimpleNamespace(image_processor=Qwen2VLImageProcessorPil(), image_token_id=image)
+    vlm = tiny_qwen2_vl()
+    paths = write_frames(tmp_path)
+    processor = vlm_processor()
     with_frames = [7, start, image, end, start, image, end, 8, 9]
     prefixes, continuations = [with_frames, [7, 8]], [[10, 11, 12], [13]]
     batch = collate_vlm(processor, prefixes, continuations, [paths, []], pad_id=PAD)

@@ -13,17 +13,17 @@ def member(tokens, reward, version, source="root"):
                        source=source, version=version, generated_version=version)
 
 
-def group(*members):
+def group(*members, images=()):
     return Group(sample_id="s-7", prompt_ids=(1, 2, 3), members=list(members), short=False, branch="no_cache",
-                 buffer_event="none")
+                 buffer_event="none", images=images)
 
 
-def test_the_train_group_carries_the_members_tokens_rewards_and_common_version():
+def test_the_train_group_carries_the_frames_members_tokens_rewards_and_common_version():
     cached = GroupMember(token_ids=(4, 5), text="", reward=2.1, logprobs=(-0.1, -0.2), source="cache",
                          version=3, generated_version=1)  # sampled by version 1, re-scored under pi_old = 3
-    train = to_train_group(group(cached, member([6], 0.4, 3), member([7, 8, 9], 0.0, 3)))
-    assert (train.prompt_ids, train.responses, train.rewards, train.version) == (
-        [1, 2, 3], [[4, 5], [6], [7, 8, 9]], [2.1, 0.4, 0.0], 3)
+    train = to_train_group(group(cached, member([6], 0.4, 3), member([7, 8, 9], 0.0, 3), images=("f0.png", "f1.png")))
+    assert (train.prompt_ids, train.responses, train.rewards, train.version, train.images) == (
+        [1, 2, 3], [[4, 5], [6], [7, 8, 9]], [2.1, 0.4, 0.0], 3, ("f0.png", "f1.png"))
 
 
 def test_a_member_of_another_version_is_refused_even_behind_tau_star():
