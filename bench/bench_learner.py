@@ -17,12 +17,13 @@ around the pieces, without changing what runs:
 The first iteration is reported separately (first-call costs); the table shows the mean of the rest.
 
 Part 2, side by side on the last iteration's groups (the same token tensors): a fresh learner on
-the same SFT weights runs ref log-probs and one update (as the loop does: old log-probs from
-its first forward pass), and a bare forward+backward of the
-same model (plain next-token cross-entropy over the same padded batches, group by group, no
-optimiser) runs on the same batches; `--repeats` alternating rounds, medians. Tokens = padded
-prompt+response positions the model processes per pass. Reported: learner tokens/s (update only,
-and ref+update) as ratios to the bare forward+backward (target >= 0.7).
+the same SFT weights runs ref log-probs and one update (as the loop does: old log-probs from its
+first forward pass), and a bare forward+backward of the same model (plain next-token cross-entropy
+over the same padded batches, group by group, no optimiser) runs on the same batches, once per
+optimiser step the update takes (`optim.updates_per_iteration`, 1 by default), so both sides make
+the same passes; `--repeats` alternating rounds, medians. Tokens = padded prompt+response
+positions the model processes per pass. Reported: learner tokens/s (update only, and ref+update)
+as ratios to the bare forward+backward (target >= 0.7).
 
 Prints tables and writes JSON (default bench/results/learner.json, shape in bench/common.py).
 Usage: python bench/bench_learner.py [--preset default] [--iterations 3] [--set key=value ...]
@@ -130,12 +131,11 @@ def real_run(job) -> dict:
 def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict:
     """Learner (ref + update, old log-probs from its first pass) vs bare forward+backward on the same
     groups, alternating, medians."""
-    from learner.learner import Learner
     from learner.model import load_policy
-    from qsgrpo.local import learner_settings
+    from qsgrpo.local import build_learner
 
     groups = [replace(g, version=None) for g in groups]
-    learner = Learner(load_policy(model_dir), load_policy(model_dir), pad_id, learner_settings(job))
+    learner = build_learner(job, model_dir)
     bare_model = load_policy(model_dir).train(False)
     logp_s, update_s, bare_s = [], [], []
     for _ in range(repeats):
@@ -146,7 +146,8 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
         learner.update(groups, None, ref)
         update_s.append(time.perf_counter() - started)
         started = time.perf_counter()
-        bare_forward_backward(bare_model, groups, pad_id)
+        for _ in range(job.optim.updates_per_iteration):  # as many passes as the update's steps
+            bare_forward_backward(bare_model, groups, pad_id)
         bare_s.append(time.perf_counter() - started)
     tokens = padded_tokens(groups)
     return {"tokens_per_pass": tokens, "groups": len(groups), "responses": sum(len(g.responses) for g in groups),
