@@ -3,7 +3,8 @@
     python bench/bench_generate.py [--n 10000] [--workers 2] [--seed 0]
 
 Times `driving.scenes.generate_samples` end to end (situations, planner rollouts, expert checks
-with the PDM scorer, reference progress) and prints the rate; not a test.
+with the PDM scorer, reference progress), prints the rate and writes JSON (default
+bench/results/generate.json, shape in bench/common.py); not a test.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before numpy loads
 
+from bench.common import Run, machine_line  # noqa: E402
 from driving.scenes import generate_samples  # noqa: E402
 
 
@@ -25,14 +27,22 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=10_000)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", help="JSON path (default bench/results/generate.json)")
     args = parser.parse_args()
+    bench = Run("generate", vars(args))
     t0, cpu0 = time.perf_counter(), _cpu()
     samples = generate_samples(args.n, args.seed, workers=args.workers)
     elapsed, cpu = time.perf_counter() - t0, _cpu() - cpu0
     retried = sum(s.meta["generator"]["attempt"] > 0 for s in samples)
+    results = {"scenes": len(samples), "workers": args.workers, "seconds": elapsed,
+               "scenes_per_s": len(samples) / elapsed, "cpu_ms_per_scene": 1000 * cpu / len(samples),
+               "redrawn": retried}
+    path = bench.finish(results, [], args.out)
     print(f"{len(samples)} scenes in {elapsed:.1f} s with {args.workers} worker(s): "
-          f"{len(samples) / elapsed:.0f} scenes/s, {1000 * cpu / len(samples):.1f} ms CPU per scene "
-          f"({retried} needed a redraw; load average {os.getloadavg()[0]:.1f})")
+          f"{results['scenes_per_s']:.0f} scenes/s, {results['cpu_ms_per_scene']:.1f} ms CPU per scene "
+          f"({retried} needed a redraw)")
+    print(machine_line(bench.payload(results)["machine"]))
+    print(f"wrote {path}")
 
 
 def _cpu() -> float:

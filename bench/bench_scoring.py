@@ -8,8 +8,8 @@ laterally offset, noisy), and times
   - `total_reward(text, sample, "nuscenes")` -> parse + L2/FDE.
 Each phase runs `--repeats` times with a cold cache and the median rate is reported (the machine is
 shared, single runs vary up to 2x). BLAS/OpenMP threads are pinned to 1 before numpy is imported.
-Prints the rates and writes JSON
-(default bench/results/scoring.json). Usage: python bench/bench_scoring.py [--scenes 100] [--per-scene 50]
+Prints a table and writes JSON (default bench/results/scoring.json, shape in bench/common.py).
+Usage: python bench/bench_scoring.py [--scenes 100] [--per-scene 50]
 """
 from __future__ import annotations
 
@@ -19,8 +19,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -29,6 +27,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.common import Run, format_table, machine_line  # noqa: E402
 from driving.metrics import pdm_score  # noqa: E402
 from driving.metrics.scene_data import clear_cache  # noqa: E402
 from driving.response import format_response  # noqa: E402
@@ -82,9 +81,21 @@ def run(scenes: int, per_scene: int, seed: int, repeats: int) -> dict:
         result[name] = rates[len(rates) // 2]  # the median run
         result[name.replace("_per_s", "_runs_per_s")] = rates
     result["mean_pdms_of_perturbed"] = float(np.mean([pdm_score(p, s.scene).score for s, g in pairs for p in g]))
-    result.update(threads=1, python=platform.python_version(), machine=platform.machine(),
-                  cpus=os.cpu_count(), note="shared machine: compare runs side by side, not across days")
+    result["threads"] = 1
     return result
+
+
+PHASES = (("pdms_per_s", "PDMS-scored trajectories/s (pdm_score)"),
+          ("navsim_reward_per_s", "navsim rewards/s (parse + L2 + PDMS)"),
+          ("nuscenes_reward_per_s", "nuScenes rewards/s (parse + L2/FDE)"))
+
+
+def report(payload: dict) -> str:
+    r = payload["results"]
+    table = format_table(["phase (1 core)", "median /s", "runs /s"],
+                         [[label, r[key], ", ".join(f"{v:.0f}" for v in r[key.replace("_per_s", "_runs_per_s")])]
+                          for key, label in PHASES])
+    return table + "\n" + machine_line(payload["machine"])
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -93,15 +104,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--per-scene", type=int, default=50, help="responses scored per scene")
     parser.add_argument("--seed", type=int, default=0, help="generator and perturbation seed")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per phase; the median is reported")
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "scoring.json")
+    parser.add_argument("--out", help="JSON path (default bench/results/scoring.json)")
     args = parser.parse_args(argv)
+    bench = Run("scoring", vars(args))
     result = run(args.scenes, args.per_scene, args.seed, args.repeats)
-    print(f"PDMS-scored trajectories/s (1 core): {result['pdms_per_s']:.0f}")
-    print(f"navsim rewards/s (parse + L2 + PDMS, 1 core): {result['navsim_reward_per_s']:.0f}")
-    print(f"nuScenes rewards/s (parse + L2/FDE, 1 core): {result['nuscenes_reward_per_s']:.0f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    path = bench.finish(result, [], args.out)
+    print(report(bench.payload(result)))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

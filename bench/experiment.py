@@ -286,6 +286,13 @@ def variant_note(report: dict) -> str:
     return f" Runs with their own overrides: {'; '.join(parts)}." if parts else ""
 
 
+def hard_rule(job: dict) -> str:
+    """SPEC 7's hard-sample rule of the job's benchmark, as `policy.evaluate.is_hard` applies it."""
+    if job["benchmark"] == "nuscenes":
+        return f"greedy L2 at 3 s > {job['data']['l2_threshold']} m"
+    return f"greedy PDMS < {job['data']['pdms_threshold']}"
+
+
 def render_block(report: dict) -> str:
     agg, probe, cfg = report["aggregate"], report["probe"], report["config"]
     tags = list(agg["budget"])
@@ -295,8 +302,8 @@ def render_block(report: dict) -> str:
              f"GPU: {m.get('gpu') or 'none'}; training jobs {cfg['jobs']} at a time, one thread each).", "",
              f"**Scale.** Toy policy `{cfg['preset']}` ({report['policy']['parameters']:,} parameters, "
              f"SFT loss {report['policy']['sft_final_loss']:.3f}); hard subset: {report['hard_selected']} of the "
-             f"first {cfg['job']['data']['selection_samples']} train samples (SPEC 7 rule, greedy PDMS < "
-             f"{cfg['job']['data']['pdms_threshold']}), training uses the first {report['hard_used']}; "
+             f"first {cfg['job']['data']['selection_samples']} train samples (SPEC 7 rule, {hard_rule(cfg['job'])}), "
+             f"training uses the first {report['hard_used']}; "
              f"{cfg['iterations']} iterations x {cfg['job']['data']['samples_per_iteration']} hard samples, "
              f"G = {cfg['job']['group']['g']}, K = {cfg['job']['search']['k']}, B = {cfg['job']['search']['b']}, "
              f"D = {cfg['job']['search']['d']}, max {cfg['job']['search']['max_tokens']} tokens per response, "
@@ -356,8 +363,8 @@ def render_benches(results_dir: Path) -> str:
 
     lines = ["| bench (command) | run at | 1-min load start -> end | key numbers |", "|---|---|---|---|"]
     targets = []
-    for name, key in (("engine", _engine_numbers), ("learner", _learner_numbers), ("weight_push", _push_numbers),
-                      ("e2e", _e2e_numbers), ("latency", _latency_numbers),
+    for name, key in (("engine", _engine_numbers), ("scoring", _scoring_numbers), ("learner", _learner_numbers),
+                      ("weight_push", _push_numbers), ("e2e", _e2e_numbers), ("latency", _latency_numbers),
                       ("engine_threads1", _engine_numbers), ("engine_threads2", _engine_numbers)):
         payload = load(name)
         if payload is None:
@@ -372,8 +379,8 @@ def render_benches(results_dir: Path) -> str:
     lines += ["", "| bench | target | measured | needed | met |", "|---|---|---|---|---|"]
     for name, t in targets:
         value = "-" if t["value"] is None else f"{t['value']:.3f}"
-        lines.append(f"| {name} | {t['target']} | {value} | {t['direction']} {t['threshold']} | "
-                     f"{'yes' if t['met'] else 'no'} |")
+        met = "-" if t["met"] is None else "yes" if t["met"] else "no"
+        lines.append(f"| {name} | {t['target']} | {value} | {t['direction']} {t['threshold']} | {met} |")
     return "\n".join(lines)
 
 
@@ -391,10 +398,21 @@ def _learner_numbers(r: dict) -> str:
     return f"{st['iteration']:.1f} s/iteration: {shares}; bare fwd+bwd {sb['bare_tokens_per_s']:.0f} tok/s"
 
 
+def _scoring_numbers(r: dict) -> str:
+    return (f"1 core: {r['pdms_per_s']:.0f} PDMS-scored trajectories/s, {r['navsim_reward_per_s']:.0f} navsim "
+            f"rewards/s, {r['nuscenes_reward_per_s']:.0f} nuScenes rewards/s")
+
+
 def _push_numbers(r: dict) -> str:
-    rows = [x for x in r["rows"] if x["state_dict"].startswith("synthetic")]
-    return "; ".join(f"{x['format']} x{x['actors']}: {x['push_bytes_per_s'] / 1e9:.2f} GB/s" for x in rows) + \
-        f" (copy {rows[0]['copy_bytes_per_s'] / 1e9:.2f} GB/s)"
+    """Per state dict (synthetic first, then the toy policy's): GB/s of each format and actor count."""
+    parts = []
+    for synthetic in (True, False):
+        rows = [x for x in r["rows"] if x["state_dict"].startswith("synthetic") == synthetic]
+        if rows:
+            parts.append(f"{rows[0]['state_dict']}, {rows[0]['bytes'] / 1e6:.1f} MB: " + "; ".join(
+                f"{x['format']} x{x['actors']}: {x['push_bytes_per_s'] / 1e9:.2f} GB/s" for x in rows)
+                + f" (copy {rows[0]['copy_bytes_per_s'] / 1e9:.2f} GB/s)")
+    return "<br>".join(parts)
 
 
 def _e2e_numbers(r: dict) -> str:

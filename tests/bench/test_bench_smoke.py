@@ -11,7 +11,8 @@ import os
 import pytest
 import torch
 
-from bench import bench_e2e, bench_engine, bench_latency, bench_learner, bench_weight_push, experiment, search_probe
+from bench import (bench_e2e, bench_engine, bench_latency, bench_learner, bench_scoring, bench_weight_push, experiment,
+                   search_probe)
 from bench.common import (Run, Stopwatch, TimedEngine, check_payload, cpu_label, fmt, format_table, machine_line,
                           mean_spread, percentile, ratio, summary_stats, target, write_json)
 
@@ -307,11 +308,37 @@ def test_render_benches_lists_every_target(tmp_path):
     run = Run("latency", {})
     write_json(tmp_path / "latency.json", run.payload(
         {"latency_s": {"mean": 1.5, "median": 1.25, "p90": 2.0}, "ms_per_token": 3.0},
-        [target("latency under 2 s", 1.5, 2.0, higher_is_better=False)]))
+        [target("latency under 2 s", 1.5, 2.0, higher_is_better=False), target("unmeasured", None, 0.8)]))
     text = experiment.render_benches(tmp_path)
     assert "mean 1.500 s, median 1.250 s, p90 2.000 s" in text
     assert "| latency | latency under 2 s | 1.500 | <= 2.0 | yes |" in text
-    assert "`bench/bench_engine.py` | not run" in text
+    assert "| latency | unmeasured | - | >= 0.8 | - |" in text  # not "no": nothing was measured
+    assert "`bench/bench_engine.py` | not run" in text and "`bench/bench_scoring.py` | not run" in text
+
+
+def test_render_benches_shows_scoring_and_both_push_state_dicts(tmp_path):
+    rates = {"pdms_per_s": 1234.4, "navsim_reward_per_s": 987.6, "nuscenes_reward_per_s": 30000.0}
+    write_json(tmp_path / "scoring.json", Run("scoring", {}).payload(rates))
+    row = {"format": "wire", "actors": 2, "push_bytes_per_s": 3e9, "copy_bytes_per_s": 2e9}
+    rows = [{**row, "state_dict": "synthetic 500 MB", "bytes": 500e6},
+            {**row, "state_dict": "toy policy (default)", "bytes": 4.55e6, "push_bytes_per_s": 1e9}]
+    write_json(tmp_path / "weight_push.json", Run("weight_push", {}).payload({"rows": rows}))
+    text = experiment.render_benches(tmp_path)
+    assert "1 core: 1234 PDMS-scored trajectories/s, 988 navsim rewards/s, 30000 nuScenes rewards/s" in text
+    assert ("synthetic 500 MB, 500.0 MB: wire x2: 3.00 GB/s (copy 2.00 GB/s)<br>"
+            "toy policy (default), 4.5 MB: wire x2: 1.00 GB/s (copy 2.00 GB/s)") in text
+
+
+def test_scoring_report_and_hard_rule_text():
+    payload = Run("scoring", {}).payload({"pdms_per_s": 1000.0, "pdms_runs_per_s": [900.0, 1000.0, 1100.0],
+                                          "navsim_reward_per_s": 800.0, "navsim_reward_runs_per_s": [800.0],
+                                          "nuscenes_reward_per_s": 2e4, "nuscenes_reward_runs_per_s": [2e4]})
+    check_payload(payload)
+    text = bench_scoring.report(payload)
+    assert "PDMS-scored trajectories/s (pdm_score)      1,000  900, 1000, 1100" in text and "CPUs" in text
+    data = {"pdms_threshold": 0.8, "l2_threshold": 0.5}
+    assert experiment.hard_rule({"benchmark": "navsim", "data": data}) == "greedy PDMS < 0.8"
+    assert experiment.hard_rule({"benchmark": "nuscenes", "data": data}) == "greedy L2 at 3 s > 0.5 m"
 
 
 def test_per_seed_table_pairs_runs_by_seed():
