@@ -6,7 +6,9 @@ job configures it (qsgrpo.local.engine_config), and measured side by side in one
 
   - "random prefixes" (the original measurement): `--prefixes` random-token prefixes of
     `--prefix-len` x `--n` continuations in one `sample()` call, temperature 1, up to `--max-tokens`
-    tokens; median tokens/s of `--repeats` calls after a warm-up call. Plus the prefix-cache hit
+    tokens; median tokens/s of `--repeats` calls after a warm-up call, each call after a reload of
+    the engine's own weights, which empties the prefix cache (so no call reuses an earlier call's
+    prefill, as no training iteration does after its weight push). Plus the prefix-cache hit
     ratio of 8 continuations of one fresh prefix, whose ceiling is
     7 * floor((L - 1) / block) * block / (8 * L) (the first continuation computes the prefix; hits
     come in whole KV blocks).
@@ -14,7 +16,8 @@ job configures it (qsgrpo.local.engine_config), and measured side by side in one
     (actor.search.search_many, the job's K, B, D, G, delta_hq and sampling settings, real rewards)
     against plain batched sampling of B continuations per prompt in one call (what GRPO's rollout
     does, actor.groups). Generated tokens/s of each (wall clock of the whole search: engine calls,
-    reward scoring and tree bookkeeping), their ratio (target >= 0.8), the search's time split, its
+    reward scoring and tree bookkeeping; the plain round scores nothing, so the ratio charges the
+    search for its rewards), their ratio (target >= 0.8), the search's time split, its
     engine calls and batch sizes, and its prefix-cache hit ratio = cached prefix tokens / prefix
     tokens requested (target >= 0.8). Rounds alternate plain, search, plain, ... `--repeats` times
     with fresh seeds; the ratio of the medians is reported.
@@ -44,14 +47,16 @@ def random_prefixes(count: int, length: int, vocab: int, special: set[int], seed
     return [tuple(rng.choice(plain) for _ in range(length)) for _ in range(count)]
 
 
-def throughput(engine, prefixes, n: int, max_tokens: int, repeats: int) -> dict:
-    """Median generated tokens/s over `repeats` batched calls (after one warm-up call)."""
+def throughput(engine, prefixes, n: int, max_tokens: int, repeats: int, weights: dict) -> dict:
+    """Median generated tokens/s over `repeats` batched calls (after one warm-up call), each with an
+    empty prefix cache: `weights` (the engine's own) are reloaded before it."""
     from actor.engine import SampleRequest
 
     requests = [SampleRequest(p, n=n, max_tokens=max_tokens, seed=i) for i, p in enumerate(prefixes)]
     engine.sample(requests[:1])
     rates, tokens = [], []
     for _ in range(repeats):
+        engine.load_weights(weights, engine.version)
         started = time.perf_counter()
         out = engine.sample(requests)
         elapsed = time.perf_counter() - started
@@ -185,15 +190,15 @@ def main(argv=None) -> None:
     started = time.perf_counter()
     engine = VLLMEngine(model_dir, config)
     startup = time.perf_counter() - started
+    from learner.model import load_policy, state_dict_for_engine
+
+    weights = state_dict_for_engine(load_policy(model_dir))
     tok = engine.tokenizer
     prefixes = random_prefixes(args.prefixes + 1, args.prefix_len, len(tok), set(tok.all_special_ids), seed=0)
     results = {"engine_startup_s": startup,
-               "random_prefixes": throughput(engine, prefixes[:-1], args.n, args.max_tokens, args.repeats),
+               "random_prefixes": throughput(engine, prefixes[:-1], args.n, args.max_tokens, args.repeats, weights),
                "prefix_reuse": prefix_reuse(engine, prefixes[-1])}
     if samples:
-        from learner.model import load_policy, state_dict_for_engine
-
-        weights = state_dict_for_engine(load_policy(model_dir))
         results["search_vs_plain"] = search_vs_plain(engine, load_tokenizer(model_dir), samples[: args.samples], job,
                                                      args.repeats, weights, warmup=samples[args.samples:])
     engine.close()
