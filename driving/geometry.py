@@ -128,8 +128,3 @@ class Polyline:
         direction = self.vectors[j] / self.lengths[j, None]
         points = self.starts[j] + local[..., None] * direction
         return points, np.arctan2(direction[..., 1], direction[..., 0])
-
-
-def wrap_angle(a):
-    """Angles mapped to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi

@@ -42,16 +42,6 @@ class Path:
         return cls(np.arange(len(kappa)) * ds, x, y, psi, kappa)
 
     @classmethod
-    def from_points(cls, xy: np.ndarray) -> "Path":
-        """A path through given points (heading and curvature from finite differences)."""
-        xy = np.asarray(xy, dtype=float)
-        seg = np.hypot(*np.diff(xy, axis=0).T)
-        s = np.concatenate([[0.0], np.cumsum(seg)])
-        dx, dy = np.gradient(xy[:, 0], s), np.gradient(xy[:, 1], s)
-        psi = np.unwrap(np.arctan2(dy, dx))
-        return cls(s, xy[:, 0].copy(), xy[:, 1].copy(), psi, np.gradient(psi, s))
-
-    @classmethod
     def from_polyline(cls, points) -> "Path":
         """A stored polyline (e.g. a scene's route, a chord polyline) as a smooth path on the DS
         grid: resampled, each vertex's turn spread over 5 m of heading, positions re-integrated."""
