@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from bench import (bench_e2e, bench_engine, bench_latency, bench_learner, bench_scoring, bench_weight_push, experiment,
-                   search_probe)
+                   report, search_probe)
 from bench.common import (Run, Stopwatch, TimedEngine, check_payload, cpu_label, fmt, format_table, machine_line,
                           mean_spread, percentile, ratio, summary_stats, target, write_json)
 
@@ -219,9 +219,9 @@ def test_method_row_and_beyond_spread():
     assert row["tokens_per_sample"] == 20 and row["responses_per_sample"] == 3 and row["best_reward_mean"] == 1.55
     assert row["found"] == {"2.05": 0.5, "1.0": 1.0}
     a, b = {"mean": 1.0, "std": 0.1}, {"mean": 0.7, "std": 0.1}
-    assert experiment.beyond_spread(a, b) is True and experiment.beyond_spread(b, a) is False
-    assert experiment.beyond_spread({"mean": 0.85, "std": 0.1}, b) is False  # 0.15 < 0.2
-    assert experiment.beyond_spread({"mean": None, "std": None}, b) is None
+    assert report.beyond_spread(a, b) is True and report.beyond_spread(b, a) is False
+    assert report.beyond_spread({"mean": 0.85, "std": 0.1}, b) is False  # 0.15 < 0.2
+    assert report.beyond_spread({"mean": None, "std": None}, b) is None
 
 
 def test_the_block_names_the_cpu_where_the_record_has_it():
@@ -243,8 +243,8 @@ def test_variant_parsing_and_run_specs():
     assert len(specs) == 8 and specs[2]["overrides"] == {"buffer.hq_threshold": 1.6} and specs[3]["mode"] == "qs_grpo"
     slugs = {experiment.run_slug(s) for s in specs}
     assert len(slugs) == 8 and all(c.isalnum() or c in ".-" for slug in slugs for c in slug)
-    assert experiment.variant_note({"runs": specs[:2]}) == ""
-    assert "qs_grpo K=12 B=4 (search.k = 12, search.b = 4, buffer.hq_threshold = 1.6)" in experiment.variant_note({"runs": specs})
+    assert report.variant_note({"runs": specs[:2]}) == ""
+    assert "qs_grpo K=12 B=4 (search.k = 12, search.b = 4, buffer.hq_threshold = 1.6)" in report.variant_note({"runs": specs})
 
 
 def test_the_recorded_command_runs_as_given():
@@ -262,15 +262,15 @@ def test_probe_table_and_write_doc_keep_outside_text(tmp_path):
     lines = search_probe.probe_table(probe)
     assert len(lines) == 2 + 3 and lines[2].startswith("| direct | 10 | 2.0 | 2.100 | 1.00 |")
     doc = tmp_path / "R.md"
-    experiment.write_doc(doc, "first")
+    report.write_doc(doc, "first")
     doc.write_text(doc.read_text() + "\nhand-written analysis\n")
-    experiment.write_doc(doc, "second")
+    report.write_doc(doc, "second")
     text = doc.read_text()
     assert "second" in text and "first" not in text and "hand-written analysis" in text
     (tmp_path / "plain.md").write_text("# Title\n\nprose\n")  # no block yet: appended, prose kept
-    experiment.write_doc(tmp_path / "plain.md", "x")
+    report.write_doc(tmp_path / "plain.md", "x")
     plain = (tmp_path / "plain.md").read_text()
-    assert plain.startswith("# Title\n\nprose\n") and plain.index(experiment.BEGIN) < plain.index("x\n")
+    assert plain.startswith("# Title\n\nprose\n") and plain.index(report.BEGIN) < plain.index("x\n")
 
 
 def test_held_out_samples_continue_the_test_split_past_its_end(tmp_path):
@@ -309,7 +309,7 @@ def test_render_benches_lists_every_target(tmp_path):
     write_json(tmp_path / "latency.json", run.payload(
         {"latency_s": {"mean": 1.5, "median": 1.25, "p90": 2.0}, "ms_per_token": 3.0},
         [target("latency under 2 s", 1.5, 2.0, higher_is_better=False), target("unmeasured", None, 0.8)]))
-    text = experiment.render_benches(tmp_path)
+    text = report.render_benches(tmp_path)
     assert "mean 1.500 s, median 1.250 s, p90 2.000 s" in text
     assert "| latency | latency under 2 s | 1.500 | <= 2.0 | yes |" in text
     assert "| latency | unmeasured | - | >= 0.8 | - |" in text  # not "no": nothing was measured
@@ -323,7 +323,7 @@ def test_render_benches_shows_scoring_and_both_push_state_dicts(tmp_path):
     rows = [{**row, "state_dict": "synthetic 500 MB", "bytes": 500e6},
             {**row, "state_dict": "toy policy (default)", "bytes": 4.55e6, "push_bytes_per_s": 1e9}]
     write_json(tmp_path / "weight_push.json", Run("weight_push", {}).payload({"rows": rows}))
-    text = experiment.render_benches(tmp_path)
+    text = report.render_benches(tmp_path)
     assert "1 core: 1234 PDMS-scored trajectories/s, 988 navsim rewards/s, 30000 nuScenes rewards/s" in text
     assert ("synthetic 500 MB, 500.0 MB: wire x2: 3.00 GB/s (copy 2.00 GB/s)<br>"
             "toy policy (default), 4.5 MB: wire x2: 1.00 GB/s (copy 2.00 GB/s)") in text
@@ -337,8 +337,8 @@ def test_scoring_report_and_hard_rule_text():
     text = bench_scoring.report(payload)
     assert "PDMS-scored trajectories/s (pdm_score)      1,000  900, 1000, 1100" in text and "CPUs" in text
     data = {"pdms_threshold": 0.8, "l2_threshold": 0.5}
-    assert experiment.hard_rule({"benchmark": "navsim", "data": data}) == "greedy PDMS < 0.8"
-    assert experiment.hard_rule({"benchmark": "nuscenes", "data": data}) == "greedy L2 at 3 s > 0.5 m"
+    assert report.hard_rule({"benchmark": "navsim", "data": data}) == "greedy PDMS < 0.8"
+    assert report.hard_rule({"benchmark": "nuscenes", "data": data}) == "greedy L2 at 3 s > 0.5 m"
 
 
 def test_per_seed_table_pairs_runs_by_seed():
@@ -346,12 +346,12 @@ def test_per_seed_table_pairs_runs_by_seed():
             {"tag": "qs_grpo", "seed": 0, "curve": [[0, 0.5, 1.0], [4, 0.75, 1.0]]},
             {"tag": "grpo", "seed": 1, "curve": [[0, 0.5, 1.0], [4, 0.80, 1.0]]},
             {"tag": "qs_grpo", "seed": 1, "curve": []}]
-    lines = experiment.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])
+    lines = report.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])
     assert lines[0] == "| seed | grpo | qs_grpo | qs_grpo - grpo |"
     assert lines[2] == "| 0 | 0.700 | 0.750 | +0.050 |"
     assert lines[3] == "| 1 | 0.800 | - | - |"
     # mean ± std row: grpo 0.75 ± sqrt(0.005); the one known paired difference, its std 0 (one value)
     assert lines[4] == "| mean ± std | 0.750 ± 0.071 | 0.750 | +0.050 ± 0.000 (ahead in 1 of 1) |"
     runs[3]["curve"] = [[4, 0.79, 1.0]]  # now both seeds paired: +0.05 and -0.01
-    last = experiment.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])[-1]
+    last = report.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])[-1]
     assert last == f"| mean ± std | 0.750 ± 0.071 | 0.770 ± 0.028 | +0.020 ± {math.sqrt(0.0018):.3f} (ahead in 1 of 2) |"
