@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+import redis
 import torch
 
 from learner.model import load_policy
@@ -35,16 +37,58 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in load_policy(path).state_dict().items()}
 
 
+@dataclass
+class Trace:
+    """What the qs_grpo fixture job did, observed from outside the code under test, per iteration:
+    the mini-batch's sample ids, the ids handed to the MCTS with the reward of each one's best
+    searched response (tau*_mcts; None if the search returned nothing), and the buffer's Redis hash
+    (sample id -> stored JSON) read with a separate client once the iteration has ended."""
+
+    batches: list[list[str]] = field(default_factory=list)
+    searched: list[dict[str, float | None]] = field(default_factory=list)
+    buffers: list[dict[str, str]] = field(default_factory=list)
+
+
 @pytest.fixture(scope="module")
 def qs_run(tmp_path_factory, toy_cache, redis_server):
+    import actor.groups
+    import qsgrpo.loop
+    from buffer.redis_buffer import KEY_PREFIX
+
     tmp = tmp_path_factory.mktemp("qs")
-    job = _job(tmp, toy_cache, **{"buffer.backend": "redis", "buffer.url": redis_server, "buffer.namespace": "e2e-qs"})
-    summary = run_training(job)
-    return job, summary, Path(job.out_dir)
+    # 4 hard samples, 3 a batch: every iteration is a new epoch's permutation, so iteration 2's batch
+    # shares samples with iteration 1's and both branches run (with 6, the two batches are disjoint)
+    job = _job(tmp, toy_cache, **{"buffer.backend": "redis", "buffer.url": redis_server, "buffer.namespace": "e2e-qs",
+                                  "data.max_hard_samples": 4})
+    trace = Trace()
+    minibatch, search_many = qsgrpo.loop.minibatch, actor.groups.search_many
+    client = redis.Redis.from_url(redis_server, decode_responses=True)
+
+    def recording_minibatch(*args, **kwargs):
+        batch = minibatch(*args, **kwargs)
+        trace.batches.append([s.sample_id for s in batch])
+        trace.searched.append({})
+        return batch
+
+    def recording_search_many(engine, tasks, config):
+        results = search_many(engine, tasks, config)
+        for task, result in zip(tasks, results, strict=True):
+            trace.searched[-1][task.sample_id] = None if result.best is None else result.best.reward
+        return results
+
+    def on_iteration(step: int, metrics: dict) -> None:
+        trace.buffers.append(client.hgetall(f"{KEY_PREFIX}:e2e-qs"))
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(qsgrpo.loop, "minibatch", recording_minibatch)
+        mp.setattr(actor.groups, "search_many", recording_search_many)
+        summary = run_training(job, on_iteration=on_iteration)
+    client.close()
+    return job, summary, Path(job.out_dir), trace
 
 
 def test_qs_grpo_run_updates_weights_and_writes_metrics(qs_run, toy_cache):
-    job, summary, run = qs_run
+    job, summary, run, _ = qs_run
     assert summary["state"] == "succeeded" and summary["step"] == 2
     rows = _rows(run)
     assert [r["step"] for r in rows] == [1, 2]
@@ -55,7 +99,6 @@ def test_qs_grpo_run_updates_weights_and_writes_metrics(qs_run, toy_cache):
         assert 0.0 <= r["frac_hq"] <= 1.0
     # the first iteration searches every sample (the buffer starts empty) ...
     assert rows[0]["searches"] == 3 and rows[0]["buffer_hits"] == 0
-    # ... and the buffer holds exactly the samples whose best searched response reached delta_hq
     final = _weights(latest_checkpoint(run) / "policy")
     sft = _weights(Path(toy_cache) / "tiny" / "model")
     assert any(not torch.equal(final[k], sft[k]) for k in sft)  # weights changed
@@ -65,16 +108,52 @@ def test_qs_grpo_run_updates_weights_and_writes_metrics(qs_run, toy_cache):
 
 
 def test_buffer_fills_with_high_quality_responses(qs_run):
-    job, summary, run = qs_run
+    job, summary, run, _ = qs_run
     rows = _rows(run)
     hq = job.hq_threshold
     writes = sum(r["buffer_writes"] for r in rows)
     assert rows[-1]["buffer_size"] >= 1, "no response reached delta_hq: the tiny policy is too weak for this test"
     assert writes >= rows[-1]["buffer_size"]
-    # a sample that was cached at the start of an iteration takes the cache branch (no search)
-    later = rows[1:]
-    assert all(r["buffer_hits"] + r["searches"] == r["groups"] for r in later)
     assert any(r["reward_max"] >= hq for r in rows)
+
+
+def test_a_sample_cached_at_iteration_start_takes_the_cache_branch_without_search(qs_run):
+    """SPEC 4: the branch depends only on the buffer at iteration start, i.e. on the buffer as the
+    previous iteration left it (nothing writes between iterations; a batch holds distinct samples,
+    so no write of the iteration can make another of its samples cached)."""
+    job, _, run, trace = qs_run
+    rows = _rows(run)
+    assert len(trace.batches) == len(trace.buffers) == len(rows) == job.iterations
+    hits_after_first = 0
+    for i, (row, batch, searched) in enumerate(zip(rows, trace.batches, trace.searched)):
+        assert len(set(batch)) == len(batch) == row["groups"]
+        at_start = set(trace.buffers[i - 1]) if i else set()  # the run cleared the buffer before iteration 1
+        cached = [s for s in batch if s in at_start]
+        assert set(searched) == set(batch) - at_start, f"iteration {i + 1}: searched the wrong samples"
+        assert row["buffer_hits"] == len(cached), f"iteration {i + 1}"
+        assert row["searches"] == len(batch) - len(cached), f"iteration {i + 1}"
+        hits_after_first += len(cached) if i else 0
+    assert hits_after_first >= 1, "no batch met a cached sample: the cache branch was not exercised"
+    assert sum(r["searches"] for r in rows[1:]) >= 1, "no search after the first iteration"
+
+
+def test_buffer_holds_exactly_the_samples_whose_best_searched_response_reached_delta_hq(qs_run):
+    job, _, run, trace = qs_run
+    rows = _rows(run)
+    hq = job.hq_threshold
+    reached: set[str] = set()
+    before: dict[str, str] = {}
+    for i, (row, searched, after) in enumerate(zip(rows, trace.searched, trace.buffers)):
+        reached |= {s for s, best in searched.items() if best is not None and best >= hq}
+        assert set(after) == reached, f"iteration {i + 1}"
+        assert row["buffer_size"] == len(after)
+        new = set(after) - set(before)
+        for s in new:  # a new entry is that iteration's tau*_mcts
+            assert json.loads(after[s])["reward"] == searched[s], s
+        changed = {s for s in before if after[s] != before[s]}  # the cache branch's replacements
+        assert row["buffer_writes"] == len(new) + len(changed), f"iteration {i + 1}"
+        assert row["buffer_replaced"] == len(changed), f"iteration {i + 1}"
+        before = after
 
 
 def test_buffer_entries_are_real_responses_with_their_rewards(qs_run):
@@ -85,7 +164,7 @@ def test_buffer_entries_are_real_responses_with_their_rewards(qs_run):
     from policy.prompting import decode
     from policy.tokenizer import load_tokenizer
 
-    job, _, run = qs_run
+    job, _, run, _ = qs_run
     buffer = RedisBuffer.from_url(job.buffer.url, namespace="e2e-qs", threshold=job.hq_threshold)
     samples = {s.sample_id: s for s in load_jsonl(next(Path(job.policy.cache_dir).glob("tiny/data/hard_*.jsonl")))}
     tokenizer = load_tokenizer(Path(job.policy.cache_dir) / "tiny" / "model")
@@ -98,7 +177,7 @@ def test_buffer_entries_are_real_responses_with_their_rewards(qs_run):
 
 
 def test_resume_continues_at_the_checkpoint_step(qs_run, toy_cache, tmp_path):
-    job, _, run = qs_run
+    job, _, run, _ = qs_run
     ckpt = latest_checkpoint(run)
     assert ckpt is not None and json.loads((ckpt / "meta.json").read_text())["step"] == 2
     # a longer job resumed from the 2-iteration run's directory continues at step 3
