@@ -4,9 +4,15 @@ and every buffer entry written before a kill is still there afterwards.
 
 The server is the test's own (`redis_launcher`: AOF on, `appendfsync always`), killed by pid with
 SIGKILL and restarted on the same port and data directory by a timer thread while the job runs:
-- kill 1 at the end of iteration 1 (from `on_iteration`), restarted 1 s later, so iteration 2's
-  first buffer read meets a dead server;
-- kill 2 from a timer 0.5 s after iteration 2 ends, i.e. inside iteration 3's rollouts.
+- kill 1 at the end of iteration 1 (from `on_iteration`), so iteration 2's first buffer read
+  (`get_many` at iteration start) meets a dead server;
+- kill 2 from a timer 0.5 s after iteration 2 ends, i.e. inside iteration 3's rollouts; the job's
+  next buffer call is then iteration 3's first `offer` or, without one, its `len`.
+A killed server is restarted 1 s after the kill or once the job's buffer client has retried a call
+(`call_with_backoff` running an attempt >= 1), whichever is later. A restart on a timer alone
+would not do: iteration 3 makes no buffer call from its `get_many` (before kill 2) until its
+search ends, seconds after a 1 s outage, so kill 2 would never meet the job. Gated on the retry,
+each outage lasts until the job has met it, and the test asserts that it did, once per kill.
 Right before each kill the test reads the buffer's raw hash with its own client. Afterwards each
 entry read then is present with the same JSON, or with a strictly higher reward (the compare-and-
 set replaced it later). The job must end `succeeded` with every iteration's metrics row.
@@ -25,6 +31,7 @@ from pathlib import Path
 import pytest
 import redis
 
+import buffer.redis_buffer
 from buffer.redis_buffer import KEY_PREFIX
 from driving import rewards
 
@@ -44,20 +51,43 @@ def toy_job(out_dir: Path, cache: Path, redis_url: str, namespace: str):
 
 
 class Killer:
-    """Kills the server by pid (snapshotting the buffer first) and restarts it after `down_s`."""
+    """Kills the server by pid (snapshotting the buffer first) and restarts it `down_s` later or
+    once the job's buffer client retried a call after the kill, whichever is later (module
+    docstring); `retries[k]` counts the job's retry attempts after kill k."""
 
-    def __init__(self, server, key: str, down_s: float = 1.0):
-        self.server, self.key, self.down_s = server, key, down_s
+    def __init__(self, server, key: str, down_s: float = 1.0, max_wait_s: float = 120.0):
+        self.server, self.key, self.down_s, self.max_wait_s = server, key, down_s, max_wait_s
         self.snapshots: list[dict[bytes, bytes]] = []
         self.threads: list[threading.Thread] = []
         self.errors: list[BaseException] = []
+        self.retries: list[int] = []
+        self.retries_before_any_kill = 0
+        self._retried: list[threading.Event] = []
+        self._lock = threading.Lock()
+
+    def job_retried(self) -> None:
+        """Called by the job's client (main thread) for every attempt >= 1 of a buffer call."""
+        with self._lock:
+            if not self.retries:
+                self.retries_before_any_kill += 1
+                return
+            self.retries[-1] += 1
+            self._retried[-1].set()
 
     def kill_now(self) -> None:
         client = redis.Redis.from_url(self.server.url)
         self.snapshots.append(client.hgetall(self.key))
         client.close()
+        retried = threading.Event()
+        with self._lock:
+            self.retries.append(0)
+            self._retried.append(retried)
         self.server.kill()
-        self._later(self.down_s, self.server.start)
+
+        def restart() -> None:
+            retried.wait(self.max_wait_s)  # no retry in time: restart anyway; the test's assertion says so
+            self.server.start()
+        self._later(self.down_s, restart)
 
     def kill_after(self, delay_s: float) -> None:
         self._later(delay_s, self.kill_now)
@@ -74,6 +104,8 @@ class Killer:
         self.threads.append(thread)
 
     def join(self) -> None:
+        for retried in self._retried:  # a restart still waiting for a retry happens now
+            retried.set()
         for thread in self.threads:
             thread.join(timeout=30)
 
@@ -99,6 +131,16 @@ def test_job_survives_redis_kills_and_keeps_every_entry(redis_launcher, toy_cach
         elif first_kill and step == first_kill[0] + 1 and step < ITERATIONS:
             killer.kill_after(0.5)
 
+    backoff = buffer.redis_buffer.call_with_backoff
+
+    def counting_backoff(op, *args, **kwargs):  # the job's RedisBuffer calls it for every command
+        def attempt(n: int):
+            if n >= 1:
+                killer.job_retried()
+            return op(n)
+        return backoff(attempt, *args, **kwargs)
+
+    monkeypatch.setattr(buffer.redis_buffer, "call_with_backoff", counting_backoff)
     started = time.perf_counter()
     summary = run_training(job, on_iteration=on_iteration)
     killer.join()
@@ -108,6 +150,8 @@ def test_job_survives_redis_kills_and_keeps_every_entry(redis_launcher, toy_cach
     rows = [json.loads(r) for r in (Path(job.out_dir) / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == steps
     assert len(killer.snapshots) == 2 and len(killer.snapshots[0]) >= 1, "no entry before the first kill"
+    assert len(killer.retries) == 2 and all(n >= 1 for n in killer.retries), \
+        f"a kill the job's buffer client never retried through (retries per kill: {killer.retries})"
     after = redis.Redis.from_url(server.url).hgetall(killer.key)
     for snapshot in killer.snapshots:
         for sample_id, raw in snapshot.items():
@@ -116,4 +160,5 @@ def test_job_survives_redis_kills_and_keeps_every_entry(redis_launcher, toy_cach
             assert after[sample_id] == raw or now_reward > before_reward, sample_id
     assert summary["buffer_size"] == len(after)
     figures.update(redis_kills_survived=2, entries_before_kills=[len(s) for s in killer.snapshots],
-                   entries_after=len(after), iterations=ITERATIONS, job_seconds=round(time.perf_counter() - started, 1))
+                   entries_after=len(after), job_retries_per_kill=killer.retries, iterations=ITERATIONS,
+                   job_seconds=round(time.perf_counter() - started, 1))
