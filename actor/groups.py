@@ -28,7 +28,8 @@ Settled points:
   the outcome equals comparing the cache with all of Omega_roll (Algorithm 1's order).
 - Batching: the search is batched by actor.search; the cache branch's first rollouts are one
   `engine.sample` call; each top-up round is one call for every short sample; all rescoring is one
-  `engine.score` call.
+  `engine.score` call. The buffer writes of a phase (after the search, after the cache branch's
+  rollouts, after each top-up round) are one `buffer.offer_many`, made before the next engine call.
 - `build_grpo_groups`: G direct root rollouts in one call, no search, no buffer, no confidence
   selection, no dedup and no top-up (plain GRPO sampling, the paper's ablation, SPEC 6).
 """
@@ -128,13 +129,18 @@ class _State:
         self.task, self.search = task, search
         self.extra: list[GroupMember] = []
         self.event, self.written = event, False
+        self.pending: BufferEntry | None = None  # to offer with the phase's other writes (_offer_pending)
         self.topup_rounds = self.topup_responses = 0
 
     def pool(self) -> list[GroupMember]:
         raise NotImplementedError
 
-    def add_rollouts(self, responses: Sequence[Response], source: str, buffer: HighQualityBuffer) -> None:
+    def add_rollouts(self, responses: Sequence[Response], source: str) -> None:
         self.extra += [member(r, source) for r in responses]
+
+    def offered(self, stored: bool) -> None:
+        """The buffer's answer to `pending`."""
+        self.written, self.pending = stored or self.written, None
 
     def shortfall(self, g: int) -> int:
         return g - len(compose(self.pool(), self.extra, g))
@@ -149,16 +155,19 @@ class _State:
 class _NoCache(_State):
     branch = "no_cache"
 
-    def __init__(self, task: SearchTask, result: SearchResult, buffer: HighQualityBuffer, config: GroupConfig):
+    def __init__(self, task: SearchTask, result: SearchResult, config: GroupConfig):
         super().__init__(task, result.stats, "none")
         self.best = None if result.best is None else member(result.best, "mcts_best")
         self.extra = [member(r, "root") for r in result.omega_root]
         if result.best is not None and result.best.reward >= config.search.hq_threshold:
-            self.written = buffer.offer(_entry(task.sample_id, result.best))
-            self.event = "stored" if self.written else "none"
+            self.pending = _entry(task.sample_id, result.best)
 
     def pool(self) -> list[GroupMember]:
         return ([self.best] if self.best else []) + self.extra
+
+    def offered(self, stored: bool) -> None:
+        super().offered(stored)
+        self.event = "stored" if stored else "none"
 
 
 class _Cache(_State):
@@ -175,13 +184,22 @@ class _Cache(_State):
     def pool(self) -> list[GroupMember]:
         return ([] if self.superseded else [self.cached]) + self.extra
 
-    def add_rollouts(self, responses: Sequence[Response], source: str, buffer: HighQualityBuffer) -> None:
-        """Append rollouts to Omega_roll and compare the best with the cached response (SPEC 4)."""
-        super().add_rollouts(responses, source, buffer)
+    def add_rollouts(self, responses: Sequence[Response], source: str) -> None:
+        """Append rollouts to Omega_roll and compare the best with the cached response (SPEC 4); a
+        better one is offered with the phase's other writes."""
+        super().add_rollouts(responses, source)
         best = best_response(responses)
         if best is not None and best.reward > self.best_offered:
             self.superseded, self.event, self.best_offered = True, "replaced", best.reward
-            self.written = buffer.offer(_entry(self.task.sample_id, best)) or self.written
+            self.pending = _entry(self.task.sample_id, best)
+
+
+def _offer_pending(buffer: HighQualityBuffer, states: Sequence[_State]) -> None:
+    """The phase's buffer writes in one `offer_many`, before the next engine call."""
+    pending = [s for s in states if s.pending is not None]
+    if pending:
+        for s, stored in zip(pending, buffer.offer_many([s.pending for s in pending]), strict=True):
+            s.offered(stored)
 
 
 def _entry(sample_id: str, r: Response) -> BufferEntry:
@@ -210,9 +228,10 @@ def _top_up(engine: RolloutEngine, buffer: HighQualityBuffer, states: Sequence[_
             return
         outputs = _root_rollouts(engine, [(s.task, n) for s, n in short], config.search)
         for (s, _), responses in zip(short, outputs):
-            s.add_rollouts(responses, "topup", buffer)
+            s.add_rollouts(responses, "topup")
             s.topup_rounds += 1
             s.topup_responses += len(responses)
+        _offer_pending(buffer, states)
 
 
 def _rescore_cached(engine: RolloutEngine, states: Sequence[_State]) -> None:
@@ -237,12 +256,14 @@ def build_groups(engine: RolloutEngine, buffer: HighQualityBuffer, tasks: Sequen
             raise ValueError(f"cached entry of {e.sample_id!r} given for sample {t.sample_id!r}")
     fresh = [t for t, e in zip(tasks, cached) if e is None]
     results = iter(search_many(engine, fresh, config.search) if fresh else [])
-    states = [_NoCache(t, next(results), buffer, config) if e is None else _Cache(t, e)
+    states = [_NoCache(t, next(results), config) if e is None else _Cache(t, e)
               for t, e in zip(tasks, cached)]
+    _offer_pending(buffer, states)
     cache_states = [s for s in states if isinstance(s, _Cache)]
     rolls = _root_rollouts(engine, [(s.task, config.rollouts) for s in cache_states], config.search)
     for s, responses in zip(cache_states, rolls):
-        s.add_rollouts(responses, "roll", buffer)
+        s.add_rollouts(responses, "roll")
+    _offer_pending(buffer, states)
     _top_up(engine, buffer, states, config)
     _rescore_cached(engine, states)
     return [s.group(config.search.g) for s in states]

@@ -19,7 +19,7 @@ import abc
 import json
 import math
 from dataclasses import asdict, dataclass
-from typing import Iterable
+from typing import Iterable, Sequence
 
 
 @dataclass
@@ -108,6 +108,11 @@ class HighQualityBuffer(abc.ABC):
         An entry with a non-finite reward is rejected (False), never stored; a malformed one
         (empty sample_id, non-int token ids) raises ValueError.
         """
+
+    def offer_many(self, entries: Sequence[BufferEntry]) -> list[bool]:
+        """`offer` of each entry, in order (each one its own compare-and-set); the results in order.
+        A buffer behind a round trip (the Ray actor's) makes it one call."""
+        return [self.offer(e) for e in entries]
 
     @abc.abstractmethod
     def items(self) -> list[tuple[str, BufferEntry]]:

@@ -150,6 +150,9 @@ class BufferActor:
     def offer(self, entry_json: str) -> bool:
         return self.buffer.offer(BufferEntry.from_json(entry_json))
 
+    def offer_many(self, entries_json: list[str]) -> list[bool]:
+        return self.buffer.offer_many([BufferEntry.from_json(raw) for raw in entries_json])
+
     def items(self) -> list[tuple[str, str]]:
         return [(i, e.to_json()) for i, e in self.buffer.items()]
 
@@ -179,6 +182,17 @@ class ActorBuffer(HighQualityBuffer):
             return False
         entry.validate()
         return ray.get(self.handle.offer.remote(entry.to_json()))
+
+    def offer_many(self, entries) -> list[bool]:
+        """One round trip for all entries; those below delta_hq (or non-finite) are refused here."""
+        send = [i for i, e in enumerate(entries) if self.accepts(e.reward)]
+        for i in send:
+            entries[i].validate()
+        stored = ray.get(self.handle.offer_many.remote([entries[i].to_json() for i in send])) if send else []
+        results = [False] * len(entries)
+        for i, ok in zip(send, stored):
+            results[i] = ok
+        return results
 
     def items(self) -> list[tuple[str, BufferEntry]]:
         return [(i, BufferEntry.from_json(raw)) for i, raw in ray.get(self.handle.items.remote())]

@@ -40,12 +40,19 @@ class RecordingBuffer(MemoryBuffer):
 
     def __init__(self, engine=None):
         super().__init__("job", threshold=HQ)
-        self.engine, self.offers = engine, []
+        self.engine, self.offers, self.batches = engine, [], []
+
+    def _calls(self):
+        return len(self.engine.sample_calls) if self.engine else None
 
     def offer(self, entry):
         ok = super().offer(entry)
-        self.offers.append((entry.text, entry.reward, ok, len(self.engine.sample_calls) if self.engine else None))
+        self.offers.append((entry.text, entry.reward, ok, self._calls()))
         return ok
+
+    def offer_many(self, entries):
+        self.batches.append(([e.sample_id for e in entries], self._calls()))
+        return super().offer_many(entries)
 
 
 def cached_entry(buffer, meta, reward, version=3, units=(), sample_id="x"):
@@ -227,3 +234,18 @@ def test_every_branch_keeps_the_tasks_frames_for_the_learner():
     assert (searched.branch, cached.branch, plain.branch) == ("no_cache", "cache", "grpo")
     assert searched.images == cached.images == plain.images == frames
     assert [r.images for c in engine.sample_calls for r in c] == [frames]  # the engine was sent the same frames
+
+
+def test_a_phases_buffer_writes_are_one_offer_many_before_the_next_engine_call():
+    """Two searched samples reach delta_hq: one offer_many after the search's two engine rounds;
+    the superseding rollout of a cached sample: one more, after the cache branch's rollout call."""
+    script = {**no_cache_script(), Q: [t(60, -0.1, [A]), t(61, -0.3), t(62, -0.2), t(63, -0.9)],
+              Q + tuple(A): [t(70), t(71), t(71), t(71)], (300,): [t(80), t(61), t(62), t(63)]}
+    engine = ScriptedEngine(script, version=5)
+    buffer = RecordingBuffer(engine)
+    ez = cached_entry(buffer, 90, 1.9, units=[B], sample_id="z")
+    tasks = [task(P, "x"), task(Q, "y"), task((300,), "z", {**REWARDS, 90: 1.9})]
+    groups = build_groups(engine, buffer, tasks, [None, None, ez], config())
+    assert buffer.batches == [(["x", "y"], 2), (["z"], 3)]
+    assert [g.buffer_event for g in groups] == ["stored", "stored", "replaced"]
+    assert all(g.buffer_written for g in groups) and sorted(i for i, _ in buffer.items()) == ["x", "y", "z"]

@@ -304,3 +304,14 @@ def test_base_and_memory_do_not_import_redis():
     root = pathlib.Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root)
     assert out.stdout.strip() == "False"
+
+
+def test_offer_many_is_offer_in_order(backend):
+    """Each entry its own compare-and-set, in order: later entries of a sample see earlier ones."""
+    buf = backend.make()
+    assert buf.offer(entry("kept", 2.5, "stored first")) is True
+    batch = [entry("s", 1.9, "first"), entry("s", 1.9, "equal"), entry("t", 1.0, "below delta"),
+             entry("s", 2.1, "higher"), entry("kept", 2.4, "lower than stored"), entry("u", float("nan"))]
+    assert buf.offer_many(batch) == [True, False, False, True, False, False]
+    assert {i: e.text for i, e in buf.items()} == {"kept": "stored first", "s": "higher"}
+    assert buf.offer_many([]) == []

@@ -174,9 +174,12 @@ def test_shards_are_contiguous_and_balanced():
 
 
 @ray.remote(num_cpus=0)
-def offer_elsewhere(job_json: str, buffer_actor: str | None, entries: list[str]) -> list[bool]:
-    """Offers from another process, through the buffer a rollout actor would open."""
+def offer_elsewhere(job_json: str, buffer_actor: str | None, entries: list[str], many: bool = False) -> list[bool]:
+    """Offers from another process, through the buffer a rollout actor would open (`many`: in one
+    `offer_many`, as a rollout phase makes them)."""
     buffer = actor_side_buffer(JobConfig.model_validate_json(job_json), buffer_actor)
+    if many:
+        return buffer.offer_many([BufferEntry.from_json(e) for e in entries])
     return [buffer.offer(BufferEntry.from_json(e)) for e in entries]
 
 
@@ -196,12 +199,17 @@ def test_every_process_of_a_job_sees_one_buffer(local_ray, backend, request):
         second = offer_elsewhere.remote(job.model_dump_json(), name, [entry("a", 2.2), entry("b", 2.2)])
         results = ray.get([first, second])
         assert results[0][2] is False  # below the threshold, whoever asks
+        assert ray.get(offer_elsewhere.remote(job.model_dump_json(), name, [entry("d", 2.0), entry("b", 2.2)],
+                                              many=True)) == [False, False]  # below delta_hq; not above b's 2.3
         stored = driver_side.get_many(["a", "b", "c"])
         assert {k: e.reward for k, e in stored.items()} == {"a": 2.2, "b": 2.3} and len(driver_side) == 2
         assert driver_side.get("a").text == "response 2.2" and [k for k, _ in driver_side.items()] == ["a", "b"]
         assert not driver_side.offer(BufferEntry.from_json(entry("a", 2.2)))  # equal never replaces
         assert ray.get(offer_elsewhere.remote(job.model_dump_json(), name, [entry("a", 2.25)])) == [True]
         assert driver_side.get("a").reward == 2.25
+        batch = [entry("e", 2.06), entry("e", 2.06), entry("c", 1.5), entry("a", 2.3)]
+        assert ray.get(offer_elsewhere.remote(job.model_dump_json(), name, batch, many=True)) == [True, False, False, True]
+        assert {k: e.reward for k, e in driver_side.items()} == {"a": 2.3, "b": 2.3, "e": 2.06}
     finally:
         driver_side.clear()
         if backend == "memory":
