@@ -175,12 +175,13 @@ def main(argv=None) -> None:
                         args.repeats)
     finally:
         ray.shutdown()
-    # the target is the backend's push ("wire"; "wire+copy" adds the engine load's own copy);
-    # "torch" is in the table only, as the format it replaced
-    targets = [target(f"push / in-memory copy, synthetic, {r['format']} format"
+    # the target is the backend's push ("wire"; "wire+copy" adds the engine load's own copy), for
+    # both state dicts; "torch" is in the table only, as the format it replaced
+    targets = [target(f"push / in-memory copy, {'synthetic' if r['state_dict'].startswith('synthetic') else 'toy policy'}, "
+                      f"{r['format']} format"
                       f"{' (what the backend sends)' if r['format'] == 'wire' else ' (+ the receiver copy)'}, "
                       f"{r['actors']} actor(s)", r["push_over_copy"], 0.5)
-               for r in rows if r["state_dict"].startswith("synthetic") and r["format"] != "torch"]
+               for r in rows if r["format"] != "torch"]
     path = run.finish({"rows": rows}, targets, args.out)
     print(report(run.payload({"rows": rows}, targets)))
     print(f"wrote {path}")
