@@ -93,16 +93,17 @@ def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], t
 
 
 def to_train_group(group: Group):
-    """The learner's view of a group: prompt, frames, response token ids, rewards, the pi_old version. Every
-    member must carry the same version, so that the learner's stale-version check (SPEC 6) covers
-    all of them (a cached tau* is re-scored under pi_old and carries it too)."""
+    """The learner's view of a group: prompt, frames, response token ids, rewards, the pi_old
+    version. Every member must carry the same version, so that the learner's stale-version check
+    (SPEC 6) covers all of them (a cached tau* is re-scored under pi_old and carries it too)."""
     from learner.learner import StaleGroupError, TrainGroup
 
     versions = {m.version for m in group.members}
     if len(versions) != 1:
         raise StaleGroupError(f"group of sample {group.sample_id} mixes pi_old versions {sorted(versions)}")
     return TrainGroup(prompt_ids=list(group.prompt_ids), responses=[list(m.token_ids) for m in group.members],
-                      rewards=[m.reward for m in group.members], version=versions.pop(), images=tuple(group.images))
+                      rewards=[m.reward for m in group.members], version=versions.pop(),
+                      images=tuple(group.images))
 
 
 def resume_step(job: JobConfig, learner) -> int:
