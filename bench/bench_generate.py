@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-os.environ.setdefault("OMP_NUM_THREADS", "1")  # before numpy loads
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # before numpy loads; importing the module leaves the env alone
 
 from bench.common import Run, machine_line  # noqa: E402
 from driving.scenes import generate_samples  # noqa: E402

@@ -355,3 +355,22 @@ def test_per_seed_table_pairs_runs_by_seed():
     runs[3]["curve"] = [[4, 0.79, 1.0]]  # now both seeds paired: +0.05 and -0.01
     last = report.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])[-1]
     assert last == f"| mean ± std | 0.750 ± 0.071 | 0.770 ± 0.028 | +0.020 ± {math.sqrt(0.0018):.3f} (ahead in 1 of 2) |"
+
+
+def test_importing_the_benches_leaves_the_thread_environment_alone():
+    """A bench pins threads when run, not when imported: the test process's children (engines,
+    probes of the thread count) must see the environment the suite was started with."""
+    import subprocess
+    import sys
+
+    code = ("import os; before = {k: os.environ.get(k) for k in ('OMP_NUM_THREADS', 'MKL_NUM_THREADS', "
+            "'OPENBLAS_NUM_THREADS')}; import bench.bench_scoring, bench.bench_generate, bench.bench_engine, "
+            "bench.bench_weight_push, bench.bench_learner, bench.bench_e2e, bench.bench_latency, bench.experiment; "
+            "print(before == {k: os.environ.get(k) for k in before})")
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=root,
+                         env={**env, "PYTHONPATH": str(root)})
+    assert out.stdout.strip() == "True", out.stderr[-2000:]
