@@ -184,11 +184,21 @@ class ActorBuffer(HighQualityBuffer):
         return ray.get(self.handle.offer.remote(entry.to_json()))
 
     def offer_many(self, entries) -> list[bool]:
-        """One round trip for all entries; those below delta_hq (or non-finite) are refused here."""
-        send = [i for i, e in enumerate(entries) if self.accepts(e.reward)]
-        for i in send:
-            entries[i].validate()
+        """One round trip for all entries; those below delta_hq (or non-finite) are refused here. As
+        the base method does, the entries before a malformed one are offered, then it raises."""
+        send, malformed = [], None
+        for i, e in enumerate(entries):
+            if not self.accepts(e.reward):
+                continue
+            try:
+                e.validate()
+            except ValueError as exc:
+                malformed = exc
+                break
+            send.append(i)
         stored = ray.get(self.handle.offer_many.remote([entries[i].to_json() for i in send])) if send else []
+        if malformed is not None:
+            raise malformed
         results = [False] * len(entries)
         for i, ok in zip(send, stored):
             results[i] = ok

@@ -249,3 +249,15 @@ def test_a_phases_buffer_writes_are_one_offer_many_before_the_next_engine_call()
     assert buffer.batches == [(["x", "y"], 2), (["z"], 3)]
     assert [g.buffer_event for g in groups] == ["stored", "stored", "replaced"]
     assert all(g.buffer_written for g in groups) and sorted(i for i, _ in buffer.items()) == ["x", "y", "z"]
+
+
+def test_a_topup_rollout_that_beats_the_cache_again_is_written_in_its_round():
+    """Rollout 80 (2.1) beats the cached 1.9; duplicates leave the group short; the top-up's 85 (2.3)
+    beats 80 and is written in the top-up round, before anything else runs (SPEC 4: at once)."""
+    engine = ScriptedEngine({P: [t(80, -0.5), t(61), t(61), t(61), t(85), t(63)]}, version=5)
+    buffer = RecordingBuffer(engine)
+    entry = cached_entry(buffer, 90, 1.9)
+    (group,) = build_groups(engine, buffer, [task(rewards={**REWARDS, 90: 1.9, 85: 2.3})], [entry], config())
+    assert buffer.batches == [(["x"], 1), (["x"], 2)]
+    assert [(o[0], o[2], o[3]) for o in buffer.offers] == [(text(80), True, 1), (text(85), True, 2)]
+    assert buffer.get("x").reward == 2.3 and group.buffer_event == "replaced" and group.buffer_written

@@ -315,3 +315,6 @@ def test_offer_many_is_offer_in_order(backend):
     assert buf.offer_many(batch) == [True, False, False, True, False, False]
     assert {i: e.text for i, e in buf.items()} == {"kept": "stored first", "s": "higher"}
     assert buf.offer_many([]) == []
+    with pytest.raises(ValueError):  # the entries before a malformed one are offered, then it raises
+        buf.offer_many([entry("v", 2.0, "before"), entry(sample_id="", reward=2.0), entry("w", 2.0, "after")])
+    assert buf.get("v").text == "before" and buf.get("w") is None

@@ -210,6 +210,11 @@ def test_every_process_of_a_job_sees_one_buffer(local_ray, backend, request):
         batch = [entry("e", 2.06), entry("e", 2.06), entry("c", 1.5), entry("a", 2.3)]
         assert ray.get(offer_elsewhere.remote(job.model_dump_json(), name, batch, many=True)) == [True, False, False, True]
         assert {k: e.reward for k, e in driver_side.items()} == {"a": 2.3, "b": 2.3, "e": 2.06}
+        malformed = BufferEntry("", "no sample", [1], 2.5, 0, 1.0)  # the entries before it still go in
+        with pytest.raises(ValueError):
+            driver_side.offer_many([BufferEntry.from_json(entry("f", 2.1)), malformed,
+                                    BufferEntry.from_json(entry("g", 2.1))])
+        assert driver_side.get("f").reward == 2.1 and driver_side.get("g") is None
     finally:
         driver_side.clear()
         if backend == "memory":
