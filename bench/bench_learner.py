@@ -22,8 +22,9 @@ first forward pass), and a bare forward+backward of the same model (plain next-t
 over the same padded batches, group by group, no optimiser) runs on the same batches, once per
 optimiser step the update takes (`optim.updates_per_iteration`, 1 by default), so both sides make
 the same passes; `--repeats` alternating rounds, medians. Tokens = padded prompt+response
-positions the model processes per pass. Reported: learner tokens/s (update only, and ref+update)
-as ratios to the bare forward+backward (target >= 0.7).
+positions the model processes per pass; rates count the trained tokens, per pass times passes.
+Reported: learner tokens/s (update only, and ref+update) as ratios to the bare forward+backward
+(target >= 0.7).
 
 Prints tables and writes JSON (default bench/results/learner.json, shape in bench/common.py).
 Usage: python bench/bench_learner.py [--preset default] [--iterations 3] [--set key=value ...]
@@ -151,13 +152,17 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
         bare_s.append(time.perf_counter() - started)
     tokens = padded_tokens(groups)
     return {"tokens_per_pass": tokens, "groups": len(groups), "responses": sum(len(g.responses) for g in groups),
-            **throughputs(tokens, statistics.median(logp_s), statistics.median(update_s), statistics.median(bare_s)),
+            **throughputs(tokens, statistics.median(logp_s), statistics.median(update_s), statistics.median(bare_s),
+                          passes=job.optim.updates_per_iteration),
             "logprob_runs_s": logp_s, "update_runs_s": update_s, "bare_runs_s": bare_s}
 
 
-def throughputs(tokens: int, logprobs_s: float, update_s: float, bare_s: float) -> dict:
-    """Tokens/s of the learner's update, of its whole phase (log-probs + update), of the bare pass, and ratios."""
-    update_rate, full_rate, bare_rate = ratio(tokens, update_s), ratio(tokens, logprobs_s + update_s), ratio(tokens, bare_s)
+def throughputs(tokens: int, logprobs_s: float, update_s: float, bare_s: float, passes: int = 1) -> dict:
+    """Trained tokens/s of the learner's update, of its whole phase (log-probs + update) and of the bare
+    passes, and ratios: `passes` forward+backward passes of `tokens` each (one per optimiser step) on
+    both sides; the reference log-probs are one pass more, counted as time only."""
+    trained = tokens * passes
+    update_rate, full_rate, bare_rate = ratio(trained, update_s), ratio(trained, logprobs_s + update_s), ratio(trained, bare_s)
     return {"logprobs_s": logprobs_s, "update_s": update_s, "bare_s": bare_s,
             "update_tokens_per_s": update_rate, "learner_tokens_per_s": full_rate, "bare_tokens_per_s": bare_rate,
             "update_over_bare": ratio(update_rate, bare_rate), "learner_over_bare": ratio(full_rate, bare_rate)}

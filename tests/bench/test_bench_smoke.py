@@ -178,6 +178,11 @@ def test_padded_tokens_and_throughput_ratios():
     assert bench_learner.padded_tokens(groups) == 2 * (3 + 2) + 1 * (1 + 3)
     t = bench_learner.throughputs(tokens=1000, logprobs_s=0.5, update_s=1.0, bare_s=0.8)
     assert t["update_over_bare"] == pytest.approx(0.8) and t["learner_over_bare"] == pytest.approx(0.8 / 1.5)
+    assert t["bare_tokens_per_s"] == pytest.approx(1250.0)
+    # two optimiser steps: 2000 tokens trained on each side; the ratios are unchanged
+    t2 = bench_learner.throughputs(tokens=1000, logprobs_s=0.5, update_s=2.0, bare_s=1.6, passes=2)
+    assert (t2["update_tokens_per_s"], t2["bare_tokens_per_s"]) == (pytest.approx(1000.0), pytest.approx(1250.0))
+    assert t2["learner_tokens_per_s"] == pytest.approx(2000 / 2.5) and t2["update_over_bare"] == pytest.approx(0.8)
 
 
 # --------------------------------------------------------------------------------------- e2e
