@@ -47,6 +47,20 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
     return built.model_dir, built.splits["train"].parent, built.manifest
 
 
+def refuse_vlm(model_dir: Path) -> None:
+    """A vision-language checkpoint is refused before anything is built (docs/POLICY.md, "VLM
+    policies"): the learner side takes frames, but rollout prompts and greedy evaluation still use
+    the text policy's encoding (`policy.prompting.encode_prompt`, no image placeholders), so the job
+    would fail at its first rollout, after the hard-sample selection had run without the frames."""
+    from transformers import AutoConfig
+
+    from learner.model import is_vlm_config
+
+    if is_vlm_config(AutoConfig.from_pretrained(model_dir)):
+        raise ValueError(f"policy.model_path {str(model_dir)!r} is a vision-language checkpoint; its rollout "
+                         "prompt encoding (the processor's chat template) is not wired yet, see docs/POLICY.md")
+
+
 def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:
     """What the job's settings get wrong about the policy it starts from, as sentences to log.
 
@@ -176,6 +190,7 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
 
     seed_everything(job.seed)
     model_dir, data_dir, manifest = prepare_policy(job, progress)
+    refuse_vlm(model_dir)
     warnings = budget_warnings(job, manifest)
     for warning in warnings:
         log.warning("job %s: %s", job.name, warning)
