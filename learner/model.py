@@ -135,20 +135,28 @@ def load_policy(path: str | os.PathLike, dtype: torch.dtype = torch.float32) -> 
     return cls.from_pretrained(path, dtype=dtype).eval()
 
 
-def load_processor(path: str | os.PathLike):
-    """The model's processor for a VLM checkpoint, else its tokenizer."""
-    from transformers import AutoConfig, AutoProcessor, AutoTokenizer
+def is_vlm_checkpoint(path: str | os.PathLike) -> bool:
+    """`is_vlm_config` of the checkpoint's own config."""
+    from transformers import AutoConfig
 
-    if is_vlm_config(AutoConfig.from_pretrained(path)):
-        return AutoProcessor.from_pretrained(path)
-    return AutoTokenizer.from_pretrained(path)
+    return is_vlm_config(AutoConfig.from_pretrained(path))
 
 
 def vlm_processor(path: str | os.PathLike):
     """The processor the learner needs for a VLM checkpoint's frames; None for a text policy."""
-    from transformers import AutoConfig
+    if not is_vlm_checkpoint(path):
+        return None
+    from transformers import AutoProcessor
 
-    return load_processor(path) if is_vlm_config(AutoConfig.from_pretrained(path)) else None
+    return AutoProcessor.from_pretrained(path)
+
+
+def load_processor(path: str | os.PathLike):
+    """The model's processor for a VLM checkpoint, else its tokenizer."""
+    from transformers import AutoTokenizer
+
+    processor = vlm_processor(path)
+    return processor if processor is not None else AutoTokenizer.from_pretrained(path)
 
 
 def save_policy(model: torch.nn.Module, tokenizer, path: str | os.PathLike) -> None:

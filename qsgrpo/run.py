@@ -52,11 +52,9 @@ def refuse_vlm(model_dir: Path) -> None:
     policies"): the learner side takes frames, but rollout prompts and greedy evaluation still use
     the text policy's encoding (`policy.prompting.encode_prompt`, no image placeholders), so the job
     would fail at its first rollout, after the hard-sample selection had run without the frames."""
-    from transformers import AutoConfig
+    from learner.model import is_vlm_checkpoint
 
-    from learner.model import is_vlm_config
-
-    if is_vlm_config(AutoConfig.from_pretrained(model_dir)):
+    if is_vlm_checkpoint(model_dir):
         raise ValueError(f"policy.model_path {str(model_dir)!r} is a vision-language checkpoint; its rollout "
                          "prompt encoding (the processor's chat template) is not wired yet, see docs/POLICY.md")
 
@@ -213,7 +211,7 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer):
         return RayRollouts(job, str(model_dir)), RayLearner(job, str(model_dir))
     from actor.worker import RolloutWorker
 
-    learner = build_learner(job, str(model_dir))
+    learner = build_learner(job, str(model_dir), tokenizer)
     return LocalRollouts(RolloutWorker(engine, make_buffer(job), tokenizer, job)), learner
 
 
