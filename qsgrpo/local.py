@@ -81,15 +81,16 @@ def learner_settings(job: JobConfig):
                            adv_eps=o.adv_eps)
 
 
-def build_learner(job: JobConfig, model_dir: str):
-    """The job's learner: policy and frozen reference both from the SFT dir, its pad id, and a VLM
-    policy's processor (so the learner sees the frames the engine sampled with). The one-process
-    backend and the Ray learner actor both build it here."""
+def build_learner(job: JobConfig, model_dir: str, tokenizer=None):
+    """The job's learner: policy and frozen reference both from the SFT dir, its pad id (from
+    `tokenizer`, loaded from the dir when not given), and a VLM policy's processor (so the learner
+    sees the frames the engine sampled with). The one-process backend and the Ray learner actor
+    both build it here."""
     from learner.learner import Learner
     from learner.model import load_policy, vlm_processor
     from policy.tokenizer import load_tokenizer, special_ids
 
-    pad = special_ids(load_tokenizer(model_dir))["pad"]
+    pad = special_ids(tokenizer if tokenizer is not None else load_tokenizer(model_dir))["pad"]
     return Learner(load_policy(model_dir), load_policy(model_dir), pad, learner_settings(job),
                    processor=vlm_processor(model_dir))
 
