@@ -66,11 +66,9 @@ def test_an_update_uses_the_frames_and_moves_the_rewarded_response(frames):
 
 
 def test_a_text_policy_refuses_a_group_with_frames(frames):
-    from transformers import LlamaConfig, LlamaForCausalLM
+    from tests.learner.test_learner import make_learner
 
-    text = LlamaForCausalLM(LlamaConfig(vocab_size=97, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
-                                        num_attention_heads=2, num_key_value_heads=1, pad_token_id=PAD)).eval()
-    learner = Learner(text, copy.deepcopy(text), PAD, LearnerSettings())
+    learner = make_learner()  # a text policy: no processor
     with pytest.raises(ValueError, match="text-only"):
         learner.ref_logprobs([TrainGroup(prompt_ids=[7, 8], responses=[[9]], rewards=[0.0], images=tuple(frames))])
 
