@@ -233,9 +233,13 @@ class VLLMEngine:
         self._llm.collective_rpc("reload_weights", kwargs={"weights_path": str(weights_dir)})
         self._after_load(version, started)
 
-    def _after_load(self, version: int, started: float) -> None:
+    def reset_prefix_cache(self) -> None:
+        """Drop every cached prefix KV block, so that no later request reuses an earlier prefill."""
         if not self._llm.reset_prefix_cache():
-            raise RuntimeError("vLLM refused to reset its prefix cache after a weight load")
+            raise RuntimeError("vLLM refused to reset its prefix cache")
+
+    def _after_load(self, version: int, started: float) -> None:
+        self.reset_prefix_cache()  # the old blocks hold the old weights' KV
         self._version = version
         self._stats.extra["weight_loads"] += 1
         self._stats.extra["last_load_s"] = time.perf_counter() - started

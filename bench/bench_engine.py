@@ -6,10 +6,10 @@ job configures it (qsgrpo.local.engine_config), and measured side by side in one
 
   - "random prefixes" (the original measurement): `--prefixes` random-token prefixes of
     `--prefix-len` x `--n` continuations in one `sample()` call, temperature 1, up to `--max-tokens`
-    tokens; median tokens/s of `--repeats` calls after a warm-up call, each call after a reload of
-    the engine's own weights, which empties the prefix cache (so no call reuses an earlier call's
-    prefill, as no training iteration does after its weight push). Plus the prefix-cache hit
-    ratio of 8 continuations of one fresh prefix, whose ceiling is
+    tokens; median tokens/s of `--repeats` calls after a warm-up call, each call after a reset of
+    the engine's prefix cache (so no call reuses an earlier call's prefill, as no training
+    iteration does after its weight push). Plus the prefix-cache hit ratio of 8 continuations of
+    one fresh prefix, whose ceiling is
     7 * floor((L - 1) / block) * block / (8 * L) (the first continuation computes the prefix; hits
     come in whole KV blocks).
   - "search vs plain" on `--samples` real prompts of the toy train split: the MCTS of SPEC 3
@@ -47,16 +47,16 @@ def random_prefixes(count: int, length: int, vocab: int, special: set[int], seed
     return [tuple(rng.choice(plain) for _ in range(length)) for _ in range(count)]
 
 
-def throughput(engine, prefixes, n: int, max_tokens: int, repeats: int, weights: dict) -> dict:
+def throughput(engine, prefixes, n: int, max_tokens: int, repeats: int) -> dict:
     """Median generated tokens/s over `repeats` batched calls (after one warm-up call), each with an
-    empty prefix cache: `weights` (the engine's own) are reloaded before it."""
+    empty prefix cache."""
     from actor.engine import SampleRequest
 
     requests = [SampleRequest(p, n=n, max_tokens=max_tokens, seed=i) for i, p in enumerate(prefixes)]
     engine.sample(requests[:1])
     rates, tokens = [], []
     for _ in range(repeats):
-        engine.load_weights(weights, engine.version)
+        engine.reset_prefix_cache()
         started = time.perf_counter()
         out = engine.sample(requests)
         elapsed = time.perf_counter() - started
@@ -106,12 +106,11 @@ def plain_summary(outputs, wall_s: float) -> dict:
             "responses": sum(len(c) for c in outputs)}
 
 
-def search_vs_plain(engine, tokenizer, samples, job, repeats: int, weights: dict, warmup=()) -> dict:
+def search_vs_plain(engine, tokenizer, samples, job, repeats: int, warmup=()) -> dict:
     """Alternating plain / search rounds on the same prompts; medians and their ratio (module docstring).
 
     Every round starts with an empty prefix cache, as every training iteration does (the weight push
-    resets it): `weights` (the engine's own) are reloaded before each round. `warmup`: other prompts
-    sampled once first (first-call costs)."""
+    resets it). `warmup`: other prompts sampled once first (first-call costs)."""
 
     from actor.engine import SampleRequest
     from actor.search import SearchTask, search_many
@@ -129,14 +128,14 @@ def search_vs_plain(engine, tokenizer, samples, job, repeats: int, weights: dict
     for rep in range(repeats):
         requests = [SampleRequest(p, n=config.b, max_tokens=config.max_tokens, temperature=config.temperature,
                                   top_p=config.top_p, seed=1000 * rep + i) for i, p in enumerate(prompts)]
-        engine.load_weights(weights, engine.version)
+        engine.reset_prefix_cache()
         started = time.perf_counter()
         outputs = engine.sample(requests)
         plains.append(plain_summary(outputs, time.perf_counter() - started))
         timed, scoring = TimedEngine(engine), Stopwatch()
         tasks = [SearchTask(s.sample_id, p, scoring.wrap(lambda text, s=s: reward(text, s)))
                  for s, p in zip(samples, prompts)]
-        engine.load_weights(weights, engine.version)
+        engine.reset_prefix_cache()
         started = time.perf_counter()
         results = search_many(timed, tasks, config)
         searches.append(search_summary(results, time.perf_counter() - started, timed, scoring))
@@ -190,17 +189,14 @@ def main(argv=None) -> None:
     started = time.perf_counter()
     engine = VLLMEngine(model_dir, config)
     startup = time.perf_counter() - started
-    from learner.model import load_policy, state_dict_for_engine
-
-    weights = state_dict_for_engine(load_policy(model_dir))
     tok = engine.tokenizer
     prefixes = random_prefixes(args.prefixes + 1, args.prefix_len, len(tok), set(tok.all_special_ids), seed=0)
     results = {"engine_startup_s": startup,
-               "random_prefixes": throughput(engine, prefixes[:-1], args.n, args.max_tokens, args.repeats, weights),
+               "random_prefixes": throughput(engine, prefixes[:-1], args.n, args.max_tokens, args.repeats),
                "prefix_reuse": prefix_reuse(engine, prefixes[-1])}
     if samples:
         results["search_vs_plain"] = search_vs_plain(engine, load_tokenizer(model_dir), samples[: args.samples], job,
-                                                     args.repeats, weights, warmup=samples[args.samples:])
+                                                     args.repeats, warmup=samples[args.samples:])
     engine.close()
     targets = []
     if samples:

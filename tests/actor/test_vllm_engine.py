@@ -151,6 +151,18 @@ def test_requests_sharing_a_long_prefix_hit_the_prefix_cache(base_engine, tiny_t
     assert [c.cached_tokens for c in fanned] == [reusable] * 8
 
 
+def test_reset_prefix_cache_makes_the_next_request_compute_its_whole_prefix(base_engine, tiny_tokenizer):
+    """What the engine bench relies on for a cold call: the same request hits before a reset, not after."""
+    prefix = random_prefix(100, seed=9, vocab=len(tiny_tokenizer))
+    [[first]] = base_engine.sample([greedy(prefix, 4)])
+    [[hit]] = base_engine.sample([greedy(prefix, 4)])
+    base_engine.reset_prefix_cache()
+    [[cold]] = base_engine.sample([greedy(prefix, 4)])
+    assert hit.cached_tokens == (len(prefix) - 1) // base_engine.config.block_size * base_engine.config.block_size
+    assert cold.cached_tokens == 0
+    assert cold.token_ids == hit.token_ids == first.token_ids and cold.version == first.version
+
+
 def test_load_weights_changes_outputs_matches_transformers_and_never_serves_stale_cache(
         base_engine, hf_policy, tiny_tokenizer):
     eos = tiny_tokenizer.eos_token_id

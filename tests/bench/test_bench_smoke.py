@@ -114,6 +114,29 @@ def test_hit_ratio_ceiling_by_hand():
     assert bench_engine.hit_ratio_ceiling(33, 2, 32) == pytest.approx(32 / 66)
 
 
+class _ColdCacheEngine:
+    """Records the order of sample calls and prefix-cache resets; each continuation is 3 tokens."""
+
+    def __init__(self):
+        self.events = []
+
+    def sample(self, requests):
+        from actor.engine import Completion
+
+        self.events.append(f"sample {len(requests)}")
+        return [[Completion([7, 7, 7], "", [0.0] * 3, "length")] * r.n for r in requests]
+
+    def reset_prefix_cache(self):
+        self.events.append("reset")
+
+
+def test_every_timed_random_prefix_call_starts_with_an_empty_prefix_cache():
+    engine = _ColdCacheEngine()
+    out = bench_engine.throughput(engine, [(1, 2), (3, 4)], n=2, max_tokens=3, repeats=2)
+    assert engine.events == ["sample 1", "reset", "sample 2", "reset", "sample 2"]  # warm-up, then 2 cold calls
+    assert out["tokens_per_call"] == [2 * 2 * 3] * 2 and out["sequences_per_call"] == 4
+
+
 def _search_result(sample_id, tokens, cached, prefix, rewards):
     from actor.search import Response, SearchResult, SearchStats
 
