@@ -7,10 +7,12 @@ Layout of `<cache>/<preset>/`:
 
 Reuse: `build` returns the existing directory untouched when its manifest's `config_hash` equals the
 requested preset's. The hash covers the preset's values AND the code (syntax tree, docstrings and
-comments excluded) of the modules that decide the training bytes and the training itself (generator,
-prompts, teacher, response format, tokenizer, prompting, model, SFT); a code change to any of them
-rebuilds, so a cached policy never silently disagrees with the current prompt format. A build writes into a temporary sibling directory
-and renames it into place at the end, so an interrupted build leaves no half-written cache.
+comments excluded) of every module a build runs: this one and each repository module it imports,
+directly or through another (`hashed_sources`: the generator and the PDMS check it redraws by,
+prompts, teacher, response format, tokenizer, prompting, model, the learner's log-probs SFT trains
+on, SFT). A code change to any of them rebuilds, so a cached policy never silently disagrees with
+the current code. A build writes into a temporary sibling directory and renames it into place at
+the end, so an interrupted build leaves no half-written cache.
 
 Reproducibility: a build is bit-for-bit repeatable on one machine, not across machines: the same
 preset built on another CPU came out a different policy (docs/POLICY.md, "Measured"), presumably
@@ -42,12 +44,7 @@ from policy.toymodel import MODEL_SIZES, ModelSize
 log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-HASHED_SOURCES = (
-    "driving/scenes.py", "driving/scenarios.py", "driving/planner.py", "driving/reference.py",
-    "driving/traffic.py", "driving/roads.py", "driving/schema.py", "driving/prompts.py",
-    "driving/teacher.py", "driving/response.py",
-    "policy/tokenizer.py", "policy/prompting.py", "policy/toymodel.py", "policy/sft.py",
-)
+BUILD_MODULE = "policy/build.py"  # where the import walk of `hashed_sources` starts
 SPLIT_NAMES = ("train", "val", "test")
 
 
@@ -97,9 +94,10 @@ def cpu_identity() -> dict[str, str]:
             "torch_capability": torch.backends.cpu.get_cpu_capability()}
 
 
-def _code_fingerprint(source: str) -> bytes:
-    """The module's syntax tree without docstrings (comments never reach it): edits to prose don't rebuild."""
-    tree = ast.parse(source)
+def _code_fingerprint(source: str | ast.Module) -> bytes:
+    """The module's syntax tree without docstrings (comments never reach it): edits to prose don't rebuild.
+    A parsed tree is stripped in place."""
+    tree = ast.parse(source) if isinstance(source, str) else source
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
         if isinstance(body, list) and body and isinstance(body[0], ast.Expr) \
@@ -108,13 +106,46 @@ def _code_fingerprint(source: str) -> bytes:
     return ast.dump(tree).encode()
 
 
-def config_hash(preset: Preset) -> str:
-    """sha256 of the preset's values and the code of HASHED_SOURCES (missing files hash as absent)."""
+def _module_file(root: Path, name: str) -> Path | None:
+    """The file under `root` that `import name` runs (a module or a package's __init__), else None."""
+    base = root.joinpath(*name.split("."))
+    return next((p for p in (base.with_suffix(".py"), base / "__init__.py") if p.is_file()), None)
+
+
+def hashed_sources(root: Path = REPO_ROOT, start: str = BUILD_MODULE) -> tuple[str, ...]:
+    """`start` and every module under `root` it imports, directly or through another: the absolute
+    imports anywhere in a module (function-level ones included), with the packages on their way
+    (`import a.b` runs a/__init__.py). Paths relative to `root`, sorted; other libraries are skipped."""
+    return tuple(sorted(_parsed_sources(root, start)))
+
+
+def _parsed_sources(root: Path, start: str) -> dict[str, ast.Module]:
+    """`hashed_sources` with each module's syntax tree (each file is parsed once)."""
+    trees: dict[Path, ast.Module] = {}
+    todo = [root / start]
+    while todo:
+        path = todo.pop()
+        if path in trees:
+            continue
+        trees[path] = ast.parse(path.read_text())
+        for node in ast.walk(trees[path]):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                names = [f"{node.module}.{a.name}" for a in node.names]  # `from a import b`: b may be a module
+            else:
+                continue
+            for name in names:
+                parts = name.split(".")
+                todo += [f for i in range(1, len(parts) + 1) if (f := _module_file(root, ".".join(parts[:i])))]
+    return {p.relative_to(root).as_posix(): tree for p, tree in trees.items()}
+
+
+def config_hash(preset: Preset, root: Path = REPO_ROOT) -> str:
+    """sha256 of the preset's values and the code of `hashed_sources(root)`."""
     h = hashlib.sha256(json.dumps(dataclasses.asdict(preset), sort_keys=True).encode())
-    for rel in HASHED_SOURCES:
-        path = REPO_ROOT / rel
-        code = _code_fingerprint(path.read_text()) if path.exists() else b"<absent>"
-        h.update(rel.encode() + b"\0" + code + b"\0")
+    for rel, tree in sorted(_parsed_sources(root, BUILD_MODULE).items()):
+        h.update(rel.encode() + b"\0" + _code_fingerprint(tree) + b"\0")
     return h.hexdigest()
 
 

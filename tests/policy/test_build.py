@@ -80,3 +80,48 @@ def test_the_hash_ignores_prose_but_not_code():
     assert _code_fingerprint(base) == _code_fingerprint(prose)
     assert _code_fingerprint(base) != _code_fingerprint(base.replace("X = 1", "X = 2"))
     assert _code_fingerprint(base) != _code_fingerprint(base.replace("return X", "return -X"))
+
+
+def test_the_hash_covers_every_repository_module_a_build_imports(tmp_path):
+    """A package tree made here: direct, function-level, `from package import module` and transitive
+    imports are followed (with the packages on their way); other libraries and unimported files are not."""
+    from policy.build import hashed_sources
+
+    files = {
+        "p/__init__.py": "",
+        "p/build.py": "import json\nfrom p.a import f\n\ndef g():\n    from q import c\n    import p.lazy\n",
+        "p/a.py": "from r.deep import x\n\ndef f():\n    return x\n",
+        "p/lazy.py": "",
+        "q/__init__.py": "",
+        "q/c.py": "import numpy\n",
+        "r/__init__.py": "",
+        "r/deep.py": "x = 1\n",
+        "r/unused.py": "",
+    }
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    assert hashed_sources(tmp_path, "p/build.py") == tuple(sorted(set(files) - {"r/unused.py"}))
+
+
+def test_a_code_change_in_any_module_the_build_runs_rebuilds(tmp_path):
+    """Including those outside policy/ and driving/'s data modules: the learner's log-probs SFT
+    trains on (learner/model.py) and the PDMS check the generator redraws by."""
+    from policy.build import REPO_ROOT, hashed_sources
+
+    sources = hashed_sources()
+    assert {"learner/model.py", "driving/metrics/pdms.py", "driving/datasets.py", "policy/sft.py",
+            "policy/build.py", "driving/teacher.py"} <= set(sources)
+    for rel in sources:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text((REPO_ROOT / rel).read_text())
+    tiny = PRESETS["tiny"]
+    base = config_hash(tiny, tmp_path)
+    assert base == config_hash(tiny)
+    for rel in ("learner/model.py", "driving/metrics/pdms.py"):
+        original = (tmp_path / rel).read_text()
+        (tmp_path / rel).write_text(original + "\n# a comment\n")
+        assert config_hash(tiny, tmp_path) == base, rel  # prose: reused
+        (tmp_path / rel).write_text(original + "\n_CHANGED = 1\n")
+        assert config_hash(tiny, tmp_path) != base, rel  # code: rebuilt
+        (tmp_path / rel).write_text(original)
