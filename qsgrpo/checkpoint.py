@@ -1,5 +1,6 @@
 """Checkpoints of a post-training job: enough to resume exactly (model, optimiser, scheduler, step,
-version, RNG state). The buffer persists by itself (Redis) and is not part of a checkpoint.
+version, RNG state). The buffer is not part of a checkpoint: a Redis buffer (a service job's default)
+persists by itself; a memory buffer (the CLI's default) starts empty on resume.
 
 Layout: `<out_dir>/checkpoints/step_<n>/` holding the learner's state (`learner.pt`, written and read
 by this job only, loaded with `weights_only=True`), the policy weights as safetensors (`policy/`, HF

@@ -2,8 +2,9 @@
 
 Starts, as child processes it owns: a `redis-server` (127.0.0.1, a generated password, AOF on,
 data in `<data>/redis`), a Ray head (`ray start --head --block`; GCS on a free port, never 6379
-where a system Redis may listen; dashboard on 127.0.0.1:8265; Ray token auth on with a generated
-`RAY_AUTH_TOKEN`), and the API (`python -m services`, 127.0.0.1:8000, a generated bearer token).
+where a system Redis may listen; dashboard on 127.0.0.1:8265; Ray token auth on with
+`RAY_AUTH_TOKEN` from the environment, else a generated one), and the API (`python -m services`,
+127.0.0.1:8000; bearer token `QSGRPO_API_TOKEN` from the environment, else a generated one).
 It prints the URLs, the tokens and a `curl` that posts the toy job, then waits; Ctrl-C (or any
 child dying) stops everything it started, newest first, by process id.
 

@@ -19,9 +19,9 @@ the route can answer 422 naming the field. Rules:
   (AOF), so a crashed driver, a lost buffer actor or a resumed job keeps the entries found so far;
   the config's default `memory` (the one-process CLI, which has no Redis) lives and dies with the
   driver. A body that sets `memory` gets it.
-- every number must be finite: `JobConfig` accepts `Infinity`/`NaN` in float fields without an
-  upper bound (e.g. `optim.max_grad_norm`), which then failed to encode for the registry (a 500
-  found by tests/reliability/test_api_fuzz.py); they are refused here, naming the field.
+- every number must be finite: `JobConfig` refuses `Infinity`/`NaN` itself (`allow_inf_nan=False`
+  on every section, since they once failed to encode for the registry: a 500 found by
+  tests/reliability/test_api_fuzz.py); the dumped config is checked again here, naming the field.
 Reward names are checked by `JobConfig` itself (only registered rewards validate).
 """
 from __future__ import annotations

@@ -120,7 +120,9 @@ def shard_seed(seed: int, version: int, sample_ids: Sequence[str]) -> int:
 def ensure_ray(job: JobConfig) -> None:
     """Join the cluster at RAY_ADDRESS (a Ray job's driver is already joined), else start a local one.
 
-    Workers import the project from this checkout (PYTHONPATH) and run single-threaded numerics."""
+    Workers of a cluster started here import the project from this checkout (PYTHONPATH) and run
+    single-threaded numerics (OMP_NUM_THREADS=1); on a joined cluster Ray gives each actor as many
+    OpenMP threads as the CPUs it declares, unless the environment sets them."""
     if ray.is_initialized():
         return
     ray.init(address=os.environ.get("RAY_ADDRESS", "local"), namespace=f"qsgrpo-{job.name}", log_to_driver=False,
