@@ -1,12 +1,14 @@
 """Checkpoints of a post-training job: enough to resume exactly (model, optimiser, scheduler, step,
-version, RNG state). The buffer is not part of a checkpoint: a Redis buffer (a service job's default)
-persists by itself; a memory buffer (the CLI's default) starts empty on resume.
+version, RNG state) and, for an in-process buffer (the CLI's default `memory` backend), the buffer's
+entries (`buffer.jsonl`), which `qsgrpo.loop.resume_step` puts back. A Redis buffer (a service job's
+default) persists by itself and is not part of a checkpoint.
 
 Layout: `<out_dir>/checkpoints/step_<n>/` holding the learner's state (`learner.pt`, written and read
 by this job only, loaded with `weights_only=True`), the policy weights as safetensors (`policy/`, HF
-layout, what an engine or an evaluation loads) and `meta.json`; `<out_dir>/checkpoints/latest` names
-the newest complete one. A checkpoint is written to a temporary directory and renamed into place,
-so a crash mid-write never leaves a half checkpoint as `latest`.
+layout, what an engine or an evaluation loads), `meta.json` and, where given, `buffer.jsonl` (one
+`BufferEntry` JSON a line); `<out_dir>/checkpoints/latest` names the newest complete one. A
+checkpoint is written to a temporary directory and renamed into place, so a crash mid-write never
+leaves a half checkpoint as `latest`.
 """
 from __future__ import annotations
 
@@ -14,17 +16,22 @@ import json
 import os
 import shutil
 from pathlib import Path
+from typing import Sequence
 
 import torch
 
+from buffer.base import BufferEntry
 from learner.model import save_policy
+
+BUFFER_FILE = "buffer.jsonl"
 
 
 def checkpoint_dir(out_dir: str | Path) -> Path:
     return Path(out_dir) / "checkpoints"
 
 
-def save_checkpoint(out_dir: str | Path, step: int, learner, tokenizer, extra: dict | None = None) -> Path:
+def save_checkpoint(out_dir: str | Path, step: int, learner, tokenizer, extra: dict | None = None,
+                    buffer_entries: Sequence[BufferEntry] | None = None) -> Path:
     root = checkpoint_dir(out_dir)
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step_{step}"
@@ -34,6 +41,8 @@ def save_checkpoint(out_dir: str | Path, step: int, learner, tokenizer, extra: d
     torch.save(learner.state(), tmp / "learner.pt")
     save_policy(learner.policy, tokenizer, tmp / "policy")
     (tmp / "meta.json").write_text(json.dumps({"step": step, "version": learner.version, **(extra or {})}))
+    if buffer_entries is not None:
+        (tmp / BUFFER_FILE).write_text("".join(e.to_json() + "\n" for e in buffer_entries))
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
     (root / "latest.tmp").write_text(final.name)
@@ -53,3 +62,11 @@ def load_checkpoint(path: Path, learner) -> dict:
     """Restore the learner in place; returns the checkpoint's meta (step, version, ...)."""
     learner.load_state(torch.load(path / "learner.pt", weights_only=True))
     return json.loads((path / "meta.json").read_text())
+
+
+def load_buffer_entries(path: Path) -> list[BufferEntry] | None:
+    """The buffer entries a checkpoint holds; None where it holds none (a Redis-backed job's)."""
+    file = path / BUFFER_FILE
+    if not file.exists():
+        return None
+    return [BufferEntry.from_json(line) for line in file.read_text().splitlines() if line]

@@ -20,8 +20,9 @@ from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
 from actor.groups import Group
+from buffer.base import HighQualityBuffer
 from driving.schema import Sample
-from qsgrpo.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from qsgrpo.checkpoint import latest_checkpoint, load_buffer_entries, load_checkpoint, save_checkpoint
 from qsgrpo.config import JobConfig
 from qsgrpo.metrics import group_metrics
 
@@ -51,8 +52,9 @@ def minibatch(samples: Sequence[Sample], iteration: int, size: int, seed: int) -
 
 def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], tokenizer, *,
           start: int = 0, on_iteration: Callable[[int, dict], None] | None = None,
-          should_stop: Callable[[], bool] | None = None) -> dict:
-    """Iterations `start` .. job.iterations-1; returns {"state", "step"}."""
+          should_stop: Callable[[], bool] | None = None, snapshot_buffer: HighQualityBuffer | None = None) -> dict:
+    """Iterations `start` .. job.iterations-1; returns {"state", "step"}. `snapshot_buffer`: a buffer
+    whose entries every checkpoint holds (an in-process one: a Redis buffer persists by itself)."""
     out = Path(job.out_dir)
     metrics_path = out / "metrics.jsonl"
     hq = job.hq_threshold
@@ -85,7 +87,8 @@ def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], t
         if on_iteration is not None:
             on_iteration(step, metrics)
         if step % job.checkpoint_every == 0 or step == job.iterations:
-            save_checkpoint(out, step, learner, tokenizer, {"job": job.name})
+            entries = None if snapshot_buffer is None else [e for _, e in snapshot_buffer.items()]
+            save_checkpoint(out, step, learner, tokenizer, {"job": job.name}, buffer_entries=entries)
         log.info("iteration %d: reward %.3f (best %.3f), loss %.4f, kl %.5f, %.1fs", step,
                  metrics["reward_mean"], metrics["reward_best_mean"], metrics.get("loss", float("nan")),
                  metrics.get("kl_mean", float("nan")), metrics["time_iteration"])
@@ -106,12 +109,21 @@ def to_train_group(group: Group):
                       images=tuple(group.images))
 
 
-def resume_step(job: JobConfig, learner) -> int:
-    """Restore the newest checkpoint of `job.out_dir` into the learner; the step to continue from."""
+def resume_step(job: JobConfig, learner, snapshot_buffer: HighQualityBuffer | None = None) -> int:
+    """Restore the newest checkpoint of `job.out_dir` into the learner, and into `snapshot_buffer`
+    (cleared first) the buffer entries it holds; the step to continue from."""
     path = latest_checkpoint(job.out_dir)
     if path is None:
         return 0
     meta = load_checkpoint(path, learner)
+    if snapshot_buffer is not None:
+        entries = load_buffer_entries(path)
+        snapshot_buffer.clear()
+        if entries is None:
+            log.warning("checkpoint %s holds no buffer entries (written without a snapshot): the buffer starts "
+                        "empty, and the resumed job searches samples the interrupted one had cached", path)
+        else:
+            snapshot_buffer.offer_many(entries)
     # Drop metric rows of iterations after the checkpoint: they will be run again.
     metrics_path = Path(job.out_dir) / "metrics.jsonl"
     if metrics_path.exists():

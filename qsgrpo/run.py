@@ -146,7 +146,9 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
 
     p = prepare_job(job, progress)
     data_dir, tokenizer, engine, hard, rollouts, learner = p.data_dir, p.tokenizer, p.engine, p.hard, p.rollouts, p.learner
-    start = resume_step(job, learner) if resume else 0
+    # An in-process buffer dies with the job, so its checkpoints hold its entries; Redis keeps its own.
+    snapshot = rollouts.buffer if job.buffer.backend == "memory" else None
+    start = resume_step(job, learner, snapshot) if resume else 0
     if start:
         rollouts.push_weights(learner.export_weights(), learner.version)
     elif rollouts.buffer is not None:
@@ -156,7 +158,8 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         evaluations["before"] = evaluate_sets(job, engine, tokenizer, data_dir, "before")
 
     callback = _with_progress(on_iteration, job, start) if progress else on_iteration
-    result = train(job, rollouts, learner, hard, tokenizer, start=start, on_iteration=callback, should_stop=should_stop)
+    result = train(job, rollouts, learner, hard, tokenizer, start=start, on_iteration=callback, should_stop=should_stop,
+                   snapshot_buffer=snapshot)
     if job.evaluate and result["state"] == "succeeded":
         if job.ray.backend == "ray":  # the driver's engine evaluates; it needs the final weights too
             engine.load_weights(_fetch(learner.export_weights()), learner.version)
