@@ -1,0 +1,65 @@
+"""A checkpoint holds an in-process buffer's entries and a resume puts back exactly those
+(qsgrpo.checkpoint, qsgrpo.loop.resume_step). The end-to-end check against an uninterrupted run is
+tests/e2e/test_train_loop.py::test_a_resumed_memory_buffer_job_redoes_the_uninterrupted_run."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import pytest
+
+from buffer.base import BufferEntry
+from buffer.memory import MemoryBuffer
+from qsgrpo.checkpoint import BUFFER_FILE, latest_checkpoint, load_buffer_entries, save_checkpoint
+from qsgrpo.config import load_config
+from qsgrpo.loop import resume_step
+from tests.learner.test_learner import make_learner
+
+
+class StubTokenizer:  # a checkpoint saves the tokenizer beside the weights; not under test here
+    def save_pretrained(self, path):
+        Path(path, "tokenizer.json").write_text("{}")
+
+
+def entry(sample_id: str, reward: float, version: int = 1) -> BufferEntry:
+    return BufferEntry(sample_id, f"response of {sample_id}", [3, 4, 5], reward, version, created_at=1.5)
+
+
+@pytest.fixture
+def job(tmp_path):
+    return load_config(overrides={"out_dir": str(tmp_path / "run")})
+
+
+def by_id(buffer) -> dict[str, BufferEntry]:
+    return dict(buffer.items())
+
+
+def test_resume_puts_back_exactly_the_entries_of_the_checkpoint(job):
+    saved = [entry("a", 2.2), entry("b", 2.5, version=2)]
+    save_checkpoint(job.out_dir, 3, make_learner(), StubTokenizer(), buffer_entries=saved)
+    lines = (latest_checkpoint(job.out_dir) / BUFFER_FILE).read_text().splitlines()
+    assert [BufferEntry.from_json(line) for line in lines] == saved
+
+    buffer = MemoryBuffer("resume", 2.05)
+    buffer.offer(entry("stale", 3.0))  # written after the checkpoint: not part of the state at step 3
+    buffer.offer(entry("a", 2.9))  # a better one than the checkpoint's, also from later
+    assert resume_step(job, make_learner(), buffer) == 3
+    assert by_id(buffer) == {"a": saved[0], "b": saved[1]}
+
+
+def test_an_empty_buffer_is_saved_as_empty_and_a_redis_job_saves_none(job):
+    save_checkpoint(job.out_dir, 1, make_learner(), StubTokenizer(), buffer_entries=[])
+    assert load_buffer_entries(latest_checkpoint(job.out_dir)) == []
+    save_checkpoint(job.out_dir, 2, make_learner(), StubTokenizer())  # no snapshot: a Redis buffer keeps its own
+    assert load_buffer_entries(latest_checkpoint(job.out_dir)) is None
+
+
+def test_a_checkpoint_without_entries_empties_the_buffer_and_says_so(job, caplog):
+    save_checkpoint(job.out_dir, 2, make_learner(), StubTokenizer())  # as written before checkpoints held them
+    buffer = MemoryBuffer("resume", 2.05)
+    buffer.offer(entry("stale", 3.0))
+    with caplog.at_level(logging.WARNING, logger="qsgrpo.loop"):
+        assert resume_step(job, make_learner(), buffer) == 2
+    assert len(buffer) == 0
+    assert "holds no buffer entries" in caplog.text
+
