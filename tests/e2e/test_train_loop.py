@@ -192,24 +192,23 @@ def test_resume_continues_at_the_checkpoint_step(qs_run, toy_cache, tmp_path):
 def test_a_resumed_memory_buffer_job_redoes_the_uninterrupted_run(tmp_path, toy_cache):
     """The CLI's default buffer lives in the process: a checkpoint holds its entries, and a resume
     restores them, so iteration 2 takes the same cache branch as the uninterrupted job and ends
-    with the same weights. Without the snapshot the resumed job would search the cached samples."""
-    settings = {"buffer.backend": "memory", "data.max_hard_samples": 4}  # iteration 2 meets iteration 1's samples
-    whole = _job(tmp_path / "whole", toy_cache, **settings)
-    run_training(whole)
-    part = _job(tmp_path / "part", toy_cache, iterations=1, **settings)
-    run_training(part)
-    first_checkpoint = latest_checkpoint(Path(part.out_dir))
-    saved = [json.loads(line) for line in (first_checkpoint / "buffer.jsonl").read_text().splitlines()]
-    summary = run_training(part.model_copy(update={"iterations": 2}), resume=True)
-    assert summary["resumed_from"] == 1 and summary["step"] == 2
-
-    expected, resumed = _rows(Path(whole.out_dir)), _rows(Path(part.out_dir))
+    with the same weights. Without the snapshot the resumed job would search the cached samples.
+    The job runs 2 iterations, then resumes from its step-1 checkpoint and runs iteration 2 again."""
+    job = _job(tmp_path, toy_cache, **{"buffer.backend": "memory",
+                                       "data.max_hard_samples": 4})  # iteration 2 meets iteration 1's samples
+    run_training(job)
+    run = Path(job.out_dir)
+    expected, uninterrupted = _rows(run), _weights(latest_checkpoint(run) / "policy")
     assert expected[1]["buffer_hits"] >= 1, "iteration 2 met no cached sample: nothing to restore"
-    assert len(saved) == expected[0]["buffer_size"]
-    assert all(e["reward"] >= whole.hq_threshold for e in saved)
+    saved = [json.loads(line) for line in (run / "checkpoints" / "step_1" / "buffer.jsonl").read_text().splitlines()]
+    assert len(saved) == expected[0]["buffer_size"] and all(e["reward"] >= job.hq_threshold for e in saved)
+
+    (run / "checkpoints" / "latest").write_text("step_1")  # as if the job had died during iteration 2
+    summary = run_training(job, resume=True)
+    assert summary["resumed_from"] == 1 and summary["step"] == 2
     same = ("buffer_hits", "searches", "buffer_size", "buffer_writes", "responses", "reward_mean", "loss")
-    assert [{k: r[k] for k in same} for r in resumed] == [{k: r[k] for k in same} for r in expected]
-    final, uninterrupted = (_weights(latest_checkpoint(Path(j.out_dir)) / "policy") for j in (part, whole))
+    assert [{k: r[k] for k in same} for r in _rows(run)] == [{k: r[k] for k in same} for r in expected]
+    final = _weights(latest_checkpoint(run) / "policy")
     assert all(torch.equal(final[k], uninterrupted[k]) for k in uninterrupted)
 
 
