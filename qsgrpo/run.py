@@ -87,9 +87,12 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> li
         raise ValueError("data.hard_split is required when policy.model_path is set")
     else:
         d = job.data
-        cached = data_dir / f"hard_{job.benchmark}_l2{d.l2_threshold}_pdms{d.pdms_threshold}_n{d.selection_samples}.jsonl"
+        cached = selection_path(job, data_dir)
         if not cached.exists():
             from policy.evaluate import evaluate_samples
+
+            if engine is None:
+                raise RuntimeError("selecting hard samples needs an engine (see driver_needs_engine)")
 
             log.info("selecting hard samples: greedy SFT responses to %d train samples (once per policy and rule)",
                      d.selection_samples)
@@ -105,6 +108,21 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> li
     if not samples:
         raise ValueError("no hard samples to train on")
     return samples
+
+
+def selection_path(job: JobConfig, data_dir: Path) -> Path:
+    """Where `hard_samples` caches its selection from the toy train split under `data_dir`."""
+    d = job.data
+    return data_dir / f"hard_{job.benchmark}_l2{d.l2_threshold}_pdms{d.pdms_threshold}_n{d.selection_samples}.jsonl"
+
+
+def driver_needs_engine(job: JobConfig, data_dir: Path | None) -> bool:
+    """Whether the job's own process needs an engine: it runs the rollouts (local backend), it
+    evaluates, or it has hard samples to select. A Ray job's driver otherwise starts none (no
+    KV cache to reserve, one vLLM start less per run and per resume)."""
+    if job.ray.backend == "local" or job.evaluate:
+        return True
+    return job.data.hard_split is None and data_dir is not None and not selection_path(job, data_dir).exists()
 
 
 def _hard_ids(job: JobConfig, records: list[dict]) -> list[str]:
@@ -178,7 +196,7 @@ class JobPieces:
     model_dir: Path
     data_dir: Path | None
     tokenizer: object
-    engine: object  # the driver's engine: hard-sample selection, evaluation, local rollouts
+    engine: object  # the driver's engine (hard-sample selection, evaluation, local rollouts), None if unneeded
     hard: list[Sample]
     rollouts: object  # a qsgrpo.loop.Rollouts backend
     learner: object
@@ -196,7 +214,7 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
     for warning in warnings:
         log.warning("job %s: %s", job.name, warning)
     tokenizer = load_tokenizer(model_dir)
-    engine = make_engine(job, str(model_dir))
+    engine = make_engine(job, str(model_dir)) if driver_needs_engine(job, data_dir) else None
     hard = hard_samples(job, engine, tokenizer, data_dir)
     rollouts, learner = build_backend(job, model_dir, engine, tokenizer)
     return JobPieces(model_dir, data_dir, tokenizer, engine, hard, rollouts, learner, warnings)
@@ -205,8 +223,9 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
 def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer):
     """(rollouts, learner) for the job: in this process (reusing `engine`) or as Ray actors.
 
-    With Ray, the driver keeps `engine` only for hard-sample selection and evaluation; the
-    rollout actors own their engines (services/ray_backend.py)."""
+    With Ray, the driver keeps `engine` only for hard-sample selection and evaluation (None where
+    it does neither, `driver_needs_engine`); the rollout actors own their engines
+    (services/ray_backend.py)."""
     if job.ray.backend == "ray":
         from services.ray_backend import RayLearner, RayRollouts, ensure_ray
 
