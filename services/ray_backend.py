@@ -452,18 +452,33 @@ class RayLearner:
     rollout actor; the driver fetches none of them.
     `version` is cached: it changes only in `update` and `load_state`. `policy` fetches a CPU copy
     of the model (for `qsgrpo.checkpoint`; `save_policy` writes on the learner's node instead).
+
+    The constructor only submits the actor, so its start (imports, model, reference copy) can
+    overlap the rollout actors' (`qsgrpo.run.build_backend`); `ready()` waits for it and raises
+    what its constructor raised. `version` calls `ready()` the first time it is read.
     """
 
     def __init__(self, job: JobConfig, model_dir: str, prefix: str | None = None):
         _require_ray()
         self.actor = LearnerActor.options(**learner_options(job, prefix or job.name)).remote(job, str(model_dir))
-        self.version: int = ray.get(self.actor.version.remote())
+        self._started = self.actor.version.remote()
+        self._version: int | None = None
+
+    def ready(self) -> int:
+        """Wait until the actor has started; its policy version."""
+        if self._version is None:
+            self._version = ray.get(self._started)
+        return self._version
+
+    @property
+    def version(self) -> int:
+        return self.ready()
 
     def ref_logprobs(self, groups) -> ray.ObjectRef:
         return _computed(self.actor.ref_logprobs.remote(list(groups)))
 
     def update(self, groups, old, ref) -> dict:
-        metrics, self.version = ray.get(self.actor.update.remote(list(groups), old, ref))
+        metrics, self._version = ray.get(self.actor.update.remote(list(groups), old, ref))
         return metrics
 
     def export_weights(self) -> ray.ObjectRef:
@@ -473,7 +488,7 @@ class RayLearner:
         return ray.get(self.actor.state.remote())
 
     def load_state(self, state: dict) -> None:
-        self.version = ray.get(self.actor.load_state.remote(state))
+        self._version = ray.get(self.actor.load_state.remote(state))
 
     @property
     def policy(self):
