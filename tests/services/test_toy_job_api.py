@@ -1,10 +1,16 @@
 """The README's toy job end to end through the service: POST it, poll it to completion on the
 local Ray cluster with the real training loop (`qsgrpo.run:run_training`, the service default),
-read its metrics series and its dashboard page."""
+read its metrics series and its dashboard page.
+
+The API's data root starts with the session's tiny toy policy (`toy_cache`) where the job's
+default `policy.cache_dir` points, so the driver reuses it instead of building it again (about
+50 s of SFT on one thread here; tests/policy/test_build.py covers the build and its reuse). The
+job still selects its hard samples, which that cache does not hold for the job's rule."""
 from __future__ import annotations
 
 import math
 import os
+import shutil
 
 import pytest
 
@@ -16,8 +22,11 @@ ENTRY = os.environ.get("QSGRPO_TEST_TRAINING_ENTRY", Settings().training_entry)
 
 
 @pytest.mark.slow
-def test_toy_job_runs_to_completion_through_the_api(api_factory):
+def test_toy_job_runs_to_completion_through_the_api(api_factory, toy_cache):
     api = api_factory(training_entry=ENTRY)
+    policy_cache = api.data_root / ".cache" / "policy"  # TOY_JOB's policy.cache_dir, under the data root
+    shutil.copytree(toy_cache, policy_cache)
+    given = (policy_cache / "tiny" / "manifest.json").read_bytes()
     with api.client() as client:
         created = client.post("/jobs", json=TOY_JOB)
         assert created.status_code == 201, created.text
@@ -36,3 +45,6 @@ def test_toy_job_runs_to_completion_through_the_api(api_factory):
         # where every response scored 0 and the job trained nothing).
         assert entry["clip_ratio"] <= 0.5, entry
     assert page.status_code == 200 and page.text.count('data-series="reward_mean"') >= 1
+    # the driver found the policy where the job's relative cache_dir points, and built no other
+    assert sorted(api.data_root.rglob("manifest.json")) == [policy_cache / "tiny" / "manifest.json"]
+    assert (policy_cache / "tiny" / "manifest.json").read_bytes() == given
