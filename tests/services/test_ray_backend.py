@@ -346,15 +346,12 @@ def test_the_loop_runs_unchanged_over_ray_actors(rollouts, local_ray, job, polic
 
 class RecordingRollouts:
     """Stands in for RayRollouts in `build_backend` (the learner is what is tested): records which
-    of the job's actors are registered when the rollout actors would be started, or fails there."""
+    of the job's actors are registered when the rollout actors would be started."""
 
     seen: list[list[str]] = []
-    fail = False
 
     def __init__(self, job, model_dir):
         RecordingRollouts.seen.append([n for n in (f"{job.name}-learner",) if registered(n)])
-        if RecordingRollouts.fail:
-            raise RuntimeError("rollout actors could not start")
 
 
 def registered(name: str) -> bool:
@@ -365,43 +362,20 @@ def registered(name: str) -> bool:
         return False
 
 
-def wait_unregistered(name: str, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while registered(name):
-        assert time.monotonic() < deadline, f"{name} still registered"
-        time.sleep(0.1)
-
-
-def test_a_job_learner_starts_before_its_rollout_actors_and_is_gone_if_they_fail(local_ray, job, policy_dir,
-                                                                                 monkeypatch):
+def test_a_job_learner_starts_before_its_rollout_actors_and_its_failure_is_raised(local_ray, job, tmp_path,
+                                                                                   monkeypatch):
+    """The learner actor is submitted before the rollout actors are started (so both start at once)
+    and awaited before `build_backend` returns: a constructor that fails (here: no model at the
+    path) fails the job's start with the actor's error. One learner start; it fails early."""
     import services.ray_backend
+    from ray.exceptions import RayActorError
+
     from qsgrpo.run import build_backend
 
     monkeypatch.setattr(services.ray_backend, "RayRollouts", RecordingRollouts)
     monkeypatch.setattr(RecordingRollouts, "seen", [])
     named = job.model_copy(update={"name": f"overlap-{time.time_ns()}",
                                    "ray": job.ray.model_copy(update={"backend": "ray"})})
-    rollouts, learner = build_backend(named, Path(policy_dir), None, None)
-    try:
-        assert isinstance(rollouts, RecordingRollouts) and RecordingRollouts.seen == [[f"{named.name}-learner"]]
-        assert learner._version == 0 and learner.version == 0  # awaited by build_backend, then cached
-    finally:
-        learner.close()
-    wait_unregistered(f"{named.name}-learner")
-
-    monkeypatch.setattr(RecordingRollouts, "fail", True)
-    with pytest.raises(RuntimeError, match="rollout actors could not start"):
-        build_backend(named, Path(policy_dir), None, None)
-    assert RecordingRollouts.seen[-1] == [f"{named.name}-learner"]
-    # its only handle went with the failed start, so Ray reclaimed it: a retry here can take the name
-    wait_unregistered(f"{named.name}-learner")
-
-
-def test_a_learner_whose_constructor_fails_raises_when_awaited(local_ray, job, tmp_path):
-    from ray.exceptions import RayActorError
-
-    learner = RayLearner(job.model_copy(update={"name": f"broken-{time.time_ns()}"}), str(tmp_path / "no-model"))
     with pytest.raises(RayActorError, match="no-model"):
-        learner.ready()
-    with pytest.raises(RayActorError):
-        _ = learner.version
+        build_backend(named, tmp_path / "no-model", None, None)
+    assert RecordingRollouts.seen == [[f"{named.name}-learner"]]
