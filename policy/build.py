@@ -12,7 +12,10 @@ directly or through another (`hashed_sources`: the generator and the PDMS check 
 prompts, teacher, response format, tokenizer, prompting, model, the learner's log-probs SFT trains
 on, SFT). A code change to any of them rebuilds, so a cached policy never silently disagrees with
 the current code. A build writes into a temporary sibling directory and renames it into place at
-the end, so an interrupted build leaves no half-written cache.
+the end, so an interrupted build leaves no half-written cache. Builds of one preset into one cache
+take turns (`exclusive` on `<cache>/<preset>.lock`): two jobs started at once on a fresh cache
+build it once, the second waits and reuses it. Without that, both built, and the one that finished
+last deleted the other's directory, which that job was already reading.
 
 Reproducibility: a build is bit-for-bit repeatable on one machine, not across machines: the same
 preset built on another CPU came out a different policy (docs/POLICY.md, "Measured"), presumably
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import fcntl
 import hashlib
 import json
 import logging
@@ -31,9 +35,10 @@ import os
 import platform
 import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -186,21 +191,42 @@ def build_preset(preset: Preset, cache_dir: str | Path, force: bool = False, pro
     if not force and (hit := cached(preset, cache_dir)) is not None:
         return hit
     root = Path(cache_dir) / preset.name
-    log.info("building the toy policy %r into %s (once: later calls reuse it; the default preset takes "
-             "about 12 min on one CPU thread)", preset.name, root)
-    tmp = root.with_name(f"{root.name}.building-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    previous = torch.get_num_threads()
-    try:
-        if threads:
-            torch.set_num_threads(threads)
-        manifest = _build_into(preset, tmp, progress)
-    finally:
-        torch.set_num_threads(previous)
-    shutil.rmtree(root, ignore_errors=True)
-    tmp.rename(root)
+    with exclusive(root.with_name(f"{root.name}.lock"), f"the toy policy {preset.name!r} in {cache_dir}"):
+        if not force and (hit := cached(preset, cache_dir)) is not None:  # built while this one waited
+            return hit
+        log.info("building the toy policy %r into %s (once: later calls reuse it; the default preset takes "
+                 "about 12 min on one CPU thread)", preset.name, root)
+        tmp = root.with_name(f"{root.name}.building-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        previous = torch.get_num_threads()
+        try:
+            if threads:
+                torch.set_num_threads(threads)
+            manifest = _build_into(preset, tmp, progress)
+        finally:
+            torch.set_num_threads(previous)
+        shutil.rmtree(root, ignore_errors=True)
+        tmp.rename(root)
     return _result(root, manifest, reused=False)
+
+
+@contextmanager
+def exclusive(lock_file: Path, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on `lock_file` (created if missing) for the duration: one process at
+    a time writes `what` into a shared cache; the others wait here, then find it written. The
+    operating system releases the lock when its holder exits, however it exits (flock, POSIX)."""
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_file, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("waiting for another process writing %s (%s)", what, lock_file)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def length_stats(lengths: list[int]) -> dict[str, float]:

@@ -80,34 +80,41 @@ def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:
 def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> list[Sample]:
     """The training subset D_hard (SPEC 7): the job's own split, or selected from the toy train split
     by the SFT policy's greedy results. A selection depends only on the SFT policy and the rule, so
-    it is cached beside the toy policy's data and shared by every job that starts from it."""
+    it is cached beside the toy policy's data and shared by every job that starts from it; jobs
+    that start at once take turns (`policy.build.exclusive`), and only the first selects."""
     if job.data.hard_split is not None:
         samples = load_jsonl(job.data.hard_split)
     elif data_dir is None:
         raise ValueError("data.hard_split is required when policy.model_path is set")
     else:
-        d = job.data
         cached = selection_path(job, data_dir)
         if not cached.exists():
-            from policy.evaluate import evaluate_samples
+            from policy.build import exclusive
 
             if engine is None:
                 raise RuntimeError("selecting hard samples needs an engine (see driver_needs_engine)")
-
-            log.info("selecting hard samples: greedy SFT responses to %d train samples (once per policy and rule)",
-                     d.selection_samples)
-            pool = load_jsonl(data_dir / "train.jsonl")[: d.selection_samples]
-            _, records = evaluate_samples(engine, tokenizer, pool, job.benchmark)
-            hard = set(_hard_ids(job, records))
-            tmp = cached.with_suffix(".tmp")
-            write_jsonl(tmp, [s for s in pool if s.sample_id in hard])
-            tmp.replace(cached)
+            with exclusive(cached.with_suffix(".lock"), f"the hard-sample selection {cached.name}"):
+                if not cached.exists():  # another job may have written it while this one waited
+                    _select_into(cached, job, engine, tokenizer, data_dir)
         samples = load_jsonl(cached)
     if job.data.max_hard_samples is not None:
         samples = samples[: job.data.max_hard_samples]
     if not samples:
         raise ValueError("no hard samples to train on")
     return samples
+
+
+def _select_into(cached: Path, job: JobConfig, engine, tokenizer, data_dir: Path) -> None:
+    from policy.evaluate import evaluate_samples
+
+    log.info("selecting hard samples: greedy SFT responses to %d train samples (once per policy and rule)",
+             job.data.selection_samples)
+    pool = load_jsonl(data_dir / "train.jsonl")[: job.data.selection_samples]
+    _, records = evaluate_samples(engine, tokenizer, pool, job.benchmark)
+    hard = set(_hard_ids(job, records))
+    tmp = cached.with_suffix(".tmp")
+    write_jsonl(tmp, [s for s in pool if s.sample_id in hard])
+    tmp.replace(cached)
 
 
 def selection_path(job: JobConfig, data_dir: Path) -> Path:

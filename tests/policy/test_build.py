@@ -125,3 +125,26 @@ def test_a_code_change_in_any_module_the_build_runs_rebuilds(tmp_path):
         (tmp_path / rel).write_text(original + "\n_CHANGED = 1\n")
         assert config_hash(tiny, tmp_path) != base, rel  # code: rebuilt
         (tmp_path / rel).write_text(original)
+
+
+QUICK_BUILD = """
+import dataclasses, json, sys
+from policy.build import PRESETS, build_preset
+tiny = PRESETS["tiny"]
+quick = dataclasses.replace(tiny, name="quick", n_train=24, n_val=4, n_test=4, generator_workers=1,
+                            sft=dataclasses.replace(tiny.sft, steps=2))
+print(json.dumps({"reused": build_preset(quick, sys.argv[1], progress=False).reused}))
+"""
+
+
+def test_builds_started_at_once_build_once(tmp_path):
+    """Two processes asked for one preset in one fresh cache: one builds, the other waits and reuses
+    it (policy.build.exclusive). Without the lock both built, and the last to finish replaced the
+    directory the other's job was reading."""
+    repo = Path(__file__).resolve().parents[2]
+    procs = [subprocess.Popen([sys.executable, "-c", QUICK_BUILD, str(tmp_path)], cwd=repo, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in outs]
+    assert sorted(json.loads(out.strip().splitlines()[-1])["reused"] for out, _ in outs) == [False, True]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["quick", "quick.lock"]  # no temporary directory left

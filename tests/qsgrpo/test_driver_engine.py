@@ -34,3 +34,45 @@ def test_the_selection_path_is_the_one_hard_samples_reads(tmp_path):
     assert [s.sample_id for s in hard_samples(job(), None, None, tmp_path)] == [s.sample_id for s in samples]
     with pytest.raises(RuntimeError, match="needs an engine"):
         hard_samples(job(**{"data.selection_samples": 17}), None, None, tmp_path)
+
+
+def test_jobs_starting_at_once_select_once_and_read_one_selection(tmp_path, monkeypatch):
+    """Two jobs (threads here; flock locks separate opens, so threads contend as processes do) find
+    no selection and select at once. Only one runs the greedy evaluation; the other waits and reads
+    what it wrote. (Without the lock both ran it, and both wrote one temporary file: one job's
+    replace could find it gone.) The evaluation is a stand-in that takes its time: hardness is not
+    what this test is about."""
+    import threading
+    import time
+
+    import policy.evaluate
+    from driving.datasets import write_jsonl
+    from driving.scenes import generate_samples
+
+    pool = generate_samples(6, seed=3, split="train")
+    write_jsonl(tmp_path / "train.jsonl", pool)
+    calls: list[int] = []
+
+    def slow_greedy(engine, tokenizer, samples, benchmark):
+        calls.append(len(samples))
+        time.sleep(1.0)
+        return {}, [{"sample_id": s.sample_id, "valid": i % 2 == 0, "pdms": 1.0} for i, s in enumerate(samples)]
+
+    monkeypatch.setattr(policy.evaluate, "evaluate_samples", slow_greedy)
+    picked: dict[int, list[str]] = {}
+    errors: list[BaseException] = []
+
+    def start(index: int) -> None:
+        try:
+            picked[index] = [s.sample_id for s in hard_samples(job(**{"data.selection_samples": 6}), object(),
+                                                               None, tmp_path)]
+        except BaseException as exc:  # surfaced below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=start, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=30)
+    assert errors == [] and calls == [6]
+    assert picked[0] == picked[1] == [s.sample_id for i, s in enumerate(pool) if i % 2 == 1]  # the invalid ones
