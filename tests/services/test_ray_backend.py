@@ -345,13 +345,13 @@ def test_the_loop_runs_unchanged_over_ray_actors(rollouts, local_ray, job, polic
 
 
 class RecordingRollouts:
-    """Stands in for RayRollouts in `build_backend` (the learner is what is tested): records which
-    of the job's actors are registered when the rollout actors would be started."""
+    """Stands in for RayRollouts in `build_backend` (the learner is what is tested): records whether
+    the job's learner actor is registered when the rollout actors would be started."""
 
-    seen: list[list[str]] = []
+    seen: list[bool] = []
 
     def __init__(self, job, model_dir):
-        RecordingRollouts.seen.append([n for n in (f"{job.name}-learner",) if registered(n)])
+        RecordingRollouts.seen.append(registered(f"{job.name}-learner"))
 
 
 def registered(name: str) -> bool:
@@ -378,4 +378,4 @@ def test_a_job_learner_starts_before_its_rollout_actors_and_its_failure_is_raise
                                    "ray": job.ray.model_copy(update={"backend": "ray"})})
     with pytest.raises(RayActorError, match="no-model"):
         build_backend(named, tmp_path / "no-model", None, None)
-    assert RecordingRollouts.seen == [[f"{named.name}-learner"]]
+    assert RecordingRollouts.seen == [True]
