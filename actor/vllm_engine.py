@@ -81,12 +81,6 @@ _OPEN_IN_PROCESS: dict[int, object] = {}
 _PARKED: list = []
 
 
-def _is_multimodal(model_dir: str) -> bool:
-    from transformers import AutoConfig
-
-    return getattr(AutoConfig.from_pretrained(model_dir), "vision_config", None) is not None
-
-
 class _DropRotaryReloadWarning:
     """vLLM's layer-wise reload warns "RotaryEmbedding: Failed to load weights" on every weight load:
     the rotary cos/sin cache is computed, not a weight, so no checkpoint holds it and vLLM puts the
@@ -114,12 +108,14 @@ class VLLMEngine:
         import vllm.envs
         from vllm import LLM
 
+        from learner.model import is_vlm_checkpoint
+
         if vllm.envs.VLLM_ENABLE_V1_MULTIPROCESSING == self.config.in_process:
             raise RuntimeError("vLLM's engine mode is fixed by the first engine of this process; "
                                f"cannot start one with in_process={self.config.in_process}")
         _quiet_rotary_reload_warning()
         self.model_dir = str(model_dir)
-        self.multimodal = _is_multimodal(self.model_dir)
+        self.multimodal = is_vlm_checkpoint(self.model_dir)
         started = time.perf_counter()
         self._llm = LLM(**self.config.llm_kwargs(self.model_dir, self.multimodal))
         self.tokenizer = self._llm.get_tokenizer()
