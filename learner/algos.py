@@ -13,6 +13,7 @@ Contract (SPEC 6, matching TRL's `loss_type="grpo"` aggregation):
 
 Settled here (SPEC leaves them open):
 - a group of one response has no spread: its advantage is 0 (Bessel's std of one value is NaN);
+- a group of equal rewards has advantage exactly 0, whatever the rounding of its mean;
 - a response with no valid token contributes 0 to its group's mean (it still counts in G), so an
   empty response can never produce NaN;
 - the stats are detached diagnostics over all valid tokens of the group (token-weighted).
@@ -31,7 +32,10 @@ def group_advantages(rewards: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
     rewards = rewards.to(torch.float32) if not rewards.is_floating_point() else rewards
     if rewards.numel() < 2:
         return torch.zeros_like(rewards)
-    centred = rewards - rewards.mean()
+    # Equal rewards are exactly 0: a float32 mean of equal values can be one ulp off, and that ulp
+    # over (0 + eps) would be a same-sign advantage of ~1e-3 that AdamW turns into a full step.
+    spread = rewards.max() > rewards.min()
+    centred = torch.where(spread, rewards - rewards.mean(), torch.zeros_like(rewards))
     return centred / (rewards.std(unbiased=True) + eps)
 
 

@@ -61,6 +61,9 @@ def test_advantages_by_hand():
     assert torch.allclose(adv, torch.tensor([a, -a]), atol=1e-6)
     # identical rewards carry no signal, and the eps keeps it finite
     assert torch.equal(group_advantages(torch.full((5,), 1.7)), torch.zeros(5))
+    for value in (1.3, 0.1, 2.05, 1.0 / 3.0):  # float32 means of these are off by an ulp for some G
+        for g in range(2, 9):
+            assert torch.equal(group_advantages(torch.full((g,), value)), torch.zeros(g)), (value, g)
     # a single response has no spread: 0, not NaN
     single = group_advantages(torch.tensor([2.1]))
     assert torch.equal(single, torch.zeros(1))

@@ -67,6 +67,20 @@ def test_positive_advantage_response_rises():
     assert metrics["tokens"] == 14 + 8
 
 
+def test_a_group_of_equal_rewards_leaves_the_weights_where_they_are():
+    """SPEC 6: equal rewards give A_i = 0, so with the policy at the reference (KL gradient 0) the
+    step is 0. In float32 the mean of eight rewards of 1.3 is one ulp off, and before this guard
+    that ulp over eps was a same-sign advantage of about -1e-3 that AdamW scaled to a full lr step."""
+    learner = make_learner(lr=1e-3, weight_decay=0.0)
+    rewards = [1.3] * 8
+    assert float(torch.tensor(rewards).mean()) != float(torch.tensor(rewards)[0])  # the rounding this is about
+    group = TrainGroup([5, 6, 7], [[10 + i, 20 + i, 30 + i] for i in range(8)], rewards, 0)
+    before = weights(learner.policy)
+    metrics = run_iteration(learner, [group])
+    assert metrics["steps_taken"] == 1 and metrics["grad_norm"] == 0.0
+    assert same(before, weights(learner.policy))
+
+
 def test_update_matches_a_hand_written_step():
     """Gradient accumulation over groups equals one backward of the mini-batch mean loss."""
     learner = make_learner(lr=3e-3, max_grad_norm=0.5, weight_decay=0.01)
