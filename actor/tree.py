@@ -23,9 +23,12 @@ Settled points (SPEC 3 leaves them open):
 - Splitting a suffix: its first newly generated unit ends at the first ``close_step_id`` token; the
   unit's text is the suffix text through the first ``</think_step>``. Both must agree (the same
   number of close tokens and close strings in the suffix) and the unit must be a well-formed,
-  non-empty ``<think_step>...</think_step>`` with no other format tag inside; otherwise the suffix
-  adds no edge (it is still a scored response). Edges merge by exact unit text; the first
-  completion's token ids and log-probs define the child.
+  non-empty ``<think_step>...</think_step>`` with no other format tag inside, after any whitespace
+  (which driving.response allows between tags, so a policy that writes a newline after each
+  ``</think_step>`` starts every suffix below the root with it); otherwise the suffix adds no edge
+  (it is still a scored response). The leading whitespace stays in the unit's ids and text, so a
+  node's units plus a suffix are still the exact response. Edges merge by exact unit text; the
+  first completion's token ids and log-probs define the child.
 
 Expansion rule (`expansion`): "first_unit" is SPEC 3's, above. "every_unit" is NOT SPEC 3 (an
 opt-in measured for issue 6 item 3, docs/RESULTS.md): every complete unit of a suffix, up to depth
@@ -120,8 +123,9 @@ def split_first_unit(suffix: Suffix, close_step_id: int) -> Unit | None:
         return None  # token and text disagree (a tag spelled in pieces): no trustworthy split
     end = ids.index(close_step_id) + 1
     text = suffix.text[: suffix.text.index(STEP_CLOSE) + len(STEP_CLOSE)]
-    body = text[len(STEP_OPEN): -len(STEP_CLOSE)]
-    if not text.startswith(STEP_OPEN) or not body.strip() or any(t in body for t in FORMAT_TAGS):
+    tagged = text.lstrip()  # whitespace before the tag is the policy's own layout: it stays in the unit
+    body = tagged[len(STEP_OPEN): -len(STEP_CLOSE)]
+    if not tagged.startswith(STEP_OPEN) or not body.strip() or any(t in body for t in FORMAT_TAGS):
         return None
     return Unit(tuple(ids[:end]), tuple(float(x) for x in suffix.logprobs[:end]), text)
 

@@ -6,7 +6,7 @@ or an exhausted queue is a test error). Every call is recorded. `score` teacher-
 given function of (prefix, continuation). A prefix-cache model reports, per completion, the
 longest prefix of its request that an earlier call already processed (prompt + generated tokens).
 
-Token scheme (no tokenizer): small fixed ids for the format tags, ids >= 10 are words "x<id> ".
+Token scheme (no tokenizer): small fixed ids for the format tags and a newline, ids >= 10 are words "x<id> ".
 """
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ from typing import Callable, Sequence
 
 from actor.engine import Completion, EngineStats, SampleRequest, ScoreRequest
 
-OPEN, CLOSE, META_OPEN, META_CLOSE, ANS_OPEN, ANS_CLOSE, EOS = 1, 2, 3, 4, 5, 6, 7
+OPEN, CLOSE, META_OPEN, META_CLOSE, ANS_OPEN, ANS_CLOSE, EOS, NEWLINE = 1, 2, 3, 4, 5, 6, 7, 8
 TAGS = {OPEN: "<think_step>", CLOSE: "</think_step>", META_OPEN: "<meta_action>",
-        META_CLOSE: "</meta_action>", ANS_OPEN: "<answer>", ANS_CLOSE: "</answer>", EOS: ""}
+        META_CLOSE: "</meta_action>", ANS_OPEN: "<answer>", ANS_CLOSE: "</answer>", EOS: "", NEWLINE: "\n"}
 
 
 def decode(ids: Sequence[int]) -> str:

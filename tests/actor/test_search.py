@@ -4,7 +4,7 @@ import math
 import pytest
 
 from actor.search import SearchConfig, SearchTask, search_many
-from scripted_engine import CLOSE, ScriptedEngine, decode, reward_by_meta, s, terminal, unit
+from scripted_engine import CLOSE, NEWLINE, ScriptedEngine, decode, reward_by_meta, s, terminal, unit
 
 P, Q, R = (100, 101), (200, 201, 202), (300,)
 A, B, C, D = unit(11, 12), unit(13), unit(14), unit(15)
@@ -96,6 +96,23 @@ def test_depth_limit_ends_search_by_exhaustion():
     assert res.tree.root.edges[1].child.edges == []  # B's suffixes held units C and D: no edges at D
     assert res.stats.exhausted and res.stats.simulations == 3 and res.stats.nodes == 3
     assert not res.stats.early_stopped
+
+
+def test_a_policy_that_writes_a_newline_between_units_is_searched_below_depth_one():
+    """Every suffix below the root then starts with the newline after its parent's </think_step>;
+    its first unit is still an edge, so the search goes on down (before, depth 1 had no children
+    and the tree was exhausted after two simulations), and a deep response is the exact text."""
+    nl = [NEWLINE]
+    a_c = P + tuple(A + nl + C)
+    engine = ScriptedEngine({P: [s(A, nl, B, nl, terminal(50))] * 4,
+                             P + tuple(A): [s(nl, C, nl, terminal(51))] * 4,
+                             a_c: [s(nl, terminal(52))] * 4})
+    (res,) = search_many(engine, [task()], config(k=3))
+    assert [[r.prefix_ids for r in call] for call in engine.sample_calls] == [[P], [P + tuple(A)], [a_c]]
+    deep = res.omega_mcts[-1]
+    assert deep.depth == 2 and deep.token_ids == tuple(A + nl + C + nl + terminal(52))
+    assert deep.text == decode(A + nl + C + nl + terminal(52)) and deep.reward == REWARDS[52]
+    assert [e.unit.text for e in res.tree.root.edges[0].child.edges] == ["\n" + decode(C)]
 
 
 def test_root_with_only_terminal_suffixes_ends_after_one_simulation():

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import pytest
 
 from actor.tree import ReasoningTree, split_first_unit, split_units
-from scripted_engine import CLOSE, META_OPEN, OPEN, decode, s, terminal, unit
+from scripted_engine import CLOSE, META_OPEN, NEWLINE, OPEN, decode, s, terminal, unit
 
 P = (100, 101)
 A, B, C = unit(11, 12), unit(13), unit(14)
@@ -42,6 +42,20 @@ def test_split_first_unit_takes_ids_logprobs_and_text_through_first_close():
 ])
 def test_split_first_unit_rejects_non_units(tokens):
     assert split_first_unit(comp(tokens), CLOSE) is None
+
+
+def test_a_unit_after_whitespace_is_a_unit_and_keeps_its_whitespace():
+    """driving.response allows whitespace between tags, so a policy that writes a newline after each
+    </think_step> starts every suffix below the root with one: that suffix's first unit is still an
+    edge (before, it was refused and the search never got below depth 1), and the newline stays in
+    the unit so the node's units plus a suffix are the exact response."""
+    c = comp([NEWLINE], A, [NEWLINE], terminal(50), lp=[-0.7, -0.1, -0.2, -0.3, -0.4] + [-1.0] * 8)
+    u = split_first_unit(c, CLOSE)
+    assert u.token_ids == (NEWLINE, *A) and u.text == "\n" + A_TEXT
+    assert u.logprobs == (-0.7, -0.1, -0.2, -0.3, -0.4)
+    assert [v.text for v in split_units(comp(A, [NEWLINE], C, [NEWLINE], terminal(50)), CLOSE, limit=5)] == [
+        A_TEXT, "\n<think_step>x14 </think_step>"]
+    assert split_first_unit(comp([NEWLINE], terminal(50)), CLOSE) is None  # still no unit to split
 
 
 def test_split_first_unit_rejects_token_text_disagreement():
