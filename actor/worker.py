@@ -65,7 +65,10 @@ class RolloutWorker:
         if version != self.engine.version:
             raise StaleVersionError(f"asked for version {version}, engine holds {self.engine.version}")
         start, errors0 = time.perf_counter(), self.reward_errors
-        tasks = [SearchTask(s.sample_id, self._encode(s), self._scorer(s), tuple(s.input.frames)) for s in samples]
+        # No images: the text convention (`encode_prompt`) has no image placeholders, so a policy reads
+        # the scene from the prompt alone (frame paths included), as greedy evaluation does; a VLM's
+        # frames need its chat encoding, which is not wired (docs/POLICY.md, `qsgrpo.run.refuse_vlm`).
+        tasks = [SearchTask(s.sample_id, self._encode(s), self._scorer(s)) for s in samples]
         if self.job.mode == "grpo":
             groups = build_grpo_groups(self.engine, tasks, self.search_config)
         else:

@@ -181,3 +181,30 @@ def test_the_jobs_search_settings_reach_the_workers_search(tiny_tokenizer):
         3, 5, 4, 0.5, "sequence", "every_unit", 0.7, 0.9, 100, 6, 1.6)
     assert c.close_step_id == tiny_tokenizer.convert_tokens_to_ids("</think_step>")
     assert JobConfig().search.expansion == "first_unit"  # SPEC 3 unless a job opts in
+
+
+def test_a_text_policys_rollouts_send_no_frames_as_its_evaluation_does():
+    """Converted real data carries frame paths (SPEC 0: V is empty only for text-only policies). A
+    text policy's prompt (`encode_prompt`) names them in its text and has no image placeholders, so
+    its requests carry no images: before, rollouts sent them and vLLM's text-only engine refused
+    them, failing the job at its first rollout after its evaluation had run on the same samples."""
+    import dataclasses
+
+    from actor.worker import RolloutWorker
+    from driving.prompts import render_prompt
+    from driving.scenes import generate_samples
+    from policy.prompting import encode_prompt
+    from policy.tokenizer import to_transformers, train_tokenizer
+    from qsgrpo.config import JobConfig
+
+    [sample] = generate_samples(1, 0, split="train")
+    frames = [f"/data/cam_front_{i}.jpg" for i in range(4)]
+    sample = dataclasses.replace(sample, input=dataclasses.replace(sample.input, frames=frames))
+    tokenizer = to_transformers(train_tokenizer([render_prompt(sample)] * 3, vocab_size=400))
+    prompt = tuple(encode_prompt(tokenizer, sample))
+    assert all(tokenizer.decode(prompt).count(f) == 1 for f in frames)  # the text names each frame
+    engine = ScriptedEngine({prompt: [s(terminal(50))] * 2})
+    job = JobConfig.model_validate({"mode": "grpo", "group": {"g": 2}})
+    [group], _ = RolloutWorker(engine, None, tokenizer, job).rollout([sample], engine.version)
+    assert [r.images for call in engine.sample_calls for r in call] == [()]
+    assert len(group.members) == 2 and tuple(group.images) == ()
