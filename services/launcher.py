@@ -90,22 +90,29 @@ def subprocess_env(env: dict[str, str]) -> dict[str, str]:
     return {**{k: v for k, v in os.environ.items() if k != "QSGRPO_API_TOKEN"}, **env}
 
 
+class RayTimeout(Exception):
+    """The Ray dashboard did not answer a job-SDK call in time (or earlier calls still wait)."""
+
+
 class RayJobLauncher:
     """Ray job submission: one Ray job per submission, entrypoint = the driver command.
 
-    `status` is asked on every read of an active job, and Ray's job SDK sets no timeout on its
-    requests: a dashboard that hangs instead of refusing (a stopped head, a partitioned network)
-    would hold the API's worker threads. So a status call runs on a daemon thread of its own (one
-    that never blocks the process's exit) and counts as "cannot tell" (None) after
-    `status_timeout_s`; while `status_calls` earlier calls are still stuck, a new one is "cannot
-    tell" at once."""
+    Ray's job SDK sets no timeout on its requests, and a dashboard that hangs instead of refusing (a
+    stopped head, a partitioned network) would hold the API's worker threads: `status` is asked on
+    every read of an active job, and stuck submissions and stops fill the same thread pool until
+    `/healthz` stops answering. So every SDK call (building the client, submit, stop, status) runs
+    on a daemon thread of its own (one that never blocks the process's exit) and gives up after
+    `timeout_s`; while `calls` earlier calls are still stuck, a new one gives up at once. A status
+    that gives up is "cannot tell" (None), a submission that gives up is a LaunchError (the job is
+    marked failed, and its driver, should the submission still land, finds it not queued and does
+    not start), and a stop that gives up is a RayTimeout for the caller to log."""
 
-    def __init__(self, address: str, env: dict[str, str], status_timeout_s: float = 10.0, status_calls: int = 4):
+    def __init__(self, address: str, env: dict[str, str], timeout_s: float = 10.0, calls: int = 4):
         self._address = address
         self._env = env
         self._client = None
-        self._status_timeout_s = status_timeout_s
-        self._status_slots = threading.BoundedSemaphore(status_calls)
+        self._timeout_s = timeout_s
+        self._slots = threading.BoundedSemaphore(calls)
 
     def _jobs(self):
         # The client contacts the cluster when built; build it on first use (Ray may start later).
@@ -115,53 +122,57 @@ class RayJobLauncher:
             self._client = JobSubmissionClient(self._address)
         return self._client
 
+    def _call(self, what: str, fn):
+        """`fn()` under the time limit (class docstring): its result, or its exception raised here."""
+        if not self._slots.acquire(blocking=False):
+            raise RayTimeout(f"{what}: every call to the Ray dashboard at {self._address} is still waiting")
+        answer: dict = {}
+        answered = threading.Event()
+
+        def run() -> None:
+            try:
+                answer["value"] = fn()
+            except Exception as exc:
+                answer["error"] = exc
+            finally:
+                self._slots.release()
+                answered.set()
+
+        threading.Thread(target=run, name="ray-job-sdk", daemon=True).start()
+        if not answered.wait(self._timeout_s):
+            raise RayTimeout(f"{what}: the Ray dashboard at {self._address} did not answer in {self._timeout_s:g} s")
+        if "error" in answer:
+            raise answer["error"]
+        return answer.get("value")
+
     def submit(self, job_id: str, submission_id: str, *, resume: bool, name: str) -> None:
         try:
-            self._jobs().submit_job(
+            self._call(f"submit {submission_id}", lambda: self._jobs().submit_job(
                 entrypoint=" ".join(driver_command(job_id, resume)),
                 submission_id=submission_id,
                 runtime_env={"env_vars": self._env},
                 metadata={"qsgrpo_job_id": job_id, "job_name": name, "resume": str(resume).lower()},
-            )
-        except Exception as exc:  # connection refused, auth, duplicate id: all mean "not started"
+            ))
+        except Exception as exc:  # connection refused, auth, duplicate id, no answer: all mean "not started"
             self._client = None
             raise LaunchError(f"Ray job submission to {self._address} failed: {exc}") from exc
 
     def stop(self, submission_id: str, driver_pid: int | None = None) -> None:  # the pid is a Ray node's
-        self._jobs().stop_job(submission_id)
+        self._call(f"stop {submission_id}", lambda: self._jobs().stop_job(submission_id))
 
     def status(self, submission_id: str, driver_pid: int | None = None) -> DriverStatus | None:
-        if not self._status_slots.acquire(blocking=False):
-            log.warning("Ray job status for %s unavailable: every status call to %s is still waiting",
-                        submission_id, self._address)
+        try:
+            info = self._call(f"status of {submission_id}", lambda: self._jobs().get_job_info(submission_id))
+        except RayTimeout as exc:
+            log.warning("Ray job status unavailable: %s", exc)
             return None
-
-        answer: dict = {}
-        answered = threading.Event()
-
-        def ask() -> None:
-            try:
-                answer["info"] = self._jobs().get_job_info(submission_id)
-            except Exception as exc:
-                answer["error"] = exc
-            finally:
-                self._status_slots.release()
-                answered.set()
-
-        threading.Thread(target=ask, name="ray-job-status", daemon=True).start()
-        if not answered.wait(self._status_timeout_s):
-            log.warning("Ray job status for %s unavailable: %s did not answer in %.0f s", submission_id,
-                        self._address, self._status_timeout_s)
-            return None
-        exc = answer.get("error")
-        if exc is not None:
+        except Exception as exc:
             if isinstance(exc, RuntimeError) and "status code 404" in str(exc):  # the SDK's "does not exist"
                 return DriverStatus(UNKNOWN, False, f"the Ray cluster at {self._address} has no record of "
                                                     f"submission {submission_id} (was its head restarted?)")
             log.warning("Ray job status for %s unavailable: %s", submission_id, exc)  # unreachable: cannot tell
             self._client = None
             return None
-        info = answer["info"]
         return DriverStatus(str(info.status.value), info.status.is_terminal(), info.message or "")
 
 
@@ -227,7 +238,7 @@ def make_launcher(settings: Settings) -> Launcher:
     env = driver_env(settings)
     if settings.launcher == "subprocess":
         return SubprocessLauncher(env, settings.data_root / "logs")
-    return RayJobLauncher(settings.ray_address, env)
+    return RayJobLauncher(settings.ray_address, env, timeout_s=settings.ray_timeout_s)
 
 
 def submission_id(record: JobRecord, attempt: int) -> str:

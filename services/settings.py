@@ -13,6 +13,7 @@ pydantic model over `os.environ` rather than pydantic-settings, which is not a p
 | QSGRPO_PORT             | 8000                       | API port                                             |
 | QSGRPO_DATA_ROOT        | ./data                     | every path in a job config must resolve inside it    |
 | QSGRPO_RAY_ADDRESS      | http://127.0.0.1:8265      | Ray dashboard / job-submission address               |
+| QSGRPO_RAY_TIMEOUT_S    | 10                         | a Ray job-SDK call that takes longer gives up        |
 | QSGRPO_MAX_BODY_BYTES   | 65536                      | larger request bodies get 413 before parsing         |
 | QSGRPO_LAUNCHER         | ray                        | `ray` (job submission) or `subprocess` (no Ray)      |
 | QSGRPO_TRAINING_ENTRY   | qsgrpo.run:run_training    | `module:function` the job driver runs                |
@@ -44,6 +45,8 @@ class Settings(BaseModel):
     data_root: Path = Field(Path("data"), validate_default=True,
                             description="Job paths must resolve inside this directory.")
     ray_address: str = Field("http://127.0.0.1:8265", description="Ray dashboard / job-submission address.")
+    ray_timeout_s: float = Field(10.0, gt=0, le=600, allow_inf_nan=False,
+                                 description="Time limit of one Ray job-SDK call (submit, stop, status).")
     max_body_bytes: int = Field(65536, ge=1024, le=16 * 2**20, description="Request-body limit (413 above).")
     launcher: Literal["ray", "subprocess"] = Field("ray", description="How a job's driver is started.")
     training_entry: str = Field(

@@ -156,6 +156,35 @@ def test_unreachable_ray_cluster_is_503_and_the_job_is_recorded_failed(live):
     assert detail["config"]["out_dir"] == os.path.join(str(live.data_root), "jobs", failed[0]["id"])
 
 
+def test_a_hanging_ray_dashboard_is_503_in_time_and_the_api_keeps_answering(api_factory):
+    """A dashboard that accepts connections and never answers (a stopped head, a partitioned network):
+    before, each POST /jobs waited on it forever, and once they filled the API's thread pool even
+    /healthz stopped answering. Now each submission gives up after QSGRPO_RAY_TIMEOUT_S (503, the job
+    recorded failed with the reason) and the API goes on answering while they wait."""
+    import concurrent.futures
+    import socket
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(64)  # the kernel completes the handshakes; nothing ever reads or replies
+        hung = api_factory(ray=False, QSGRPO_RAY_ADDRESS=f"http://127.0.0.1:{server.getsockname()[1]}",
+                           QSGRPO_RAY_TIMEOUT_S="1")
+        with hung.client() as client, concurrent.futures.ThreadPoolExecutor(48) as pool:
+            started = time.monotonic()
+            posts = [pool.submit(client.post, "/jobs", json={"name": f"hung-{i}", "iterations": 1}) for i in range(48)]
+            time.sleep(0.5)
+            assert client.get("/healthz").status_code == 200  # while 48 submissions wait on the dashboard
+            replies = [f.result() for f in posts]
+            elapsed = time.monotonic() - started
+            jobs = client.get("/jobs").json()["jobs"]
+    assert [r.status_code for r in replies] == [503] * 48, replies[0].text
+    assert all("Ray job submission" in r.json()["detail"] for r in replies)
+    assert elapsed < 20, elapsed  # 48 submissions, four at a time on the dashboard, 1 s each at most
+    assert sorted(j["state"] for j in jobs if j["name"].startswith("hung-")) == ["failed"] * 48
+    details = [r.json()["detail"] for r in replies]
+    assert any("did not answer in 1 s" in d for d in details) and any("still waiting" in d for d in details)
+
+
 def test_subprocess_launcher_runs_and_cancels_jobs_without_ray(api_factory):
     local = api_factory(ray=False, QSGRPO_LAUNCHER="subprocess")
     with local.client() as client:

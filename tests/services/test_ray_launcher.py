@@ -1,24 +1,45 @@
-"""RayJobLauncher.status against a Ray dashboard that hangs: "cannot tell" within its timeout, never
-a held API thread. The hanging dashboard is a socket that accepts connections and never answers (a
+"""RayJobLauncher against a Ray dashboard that hangs: status is "cannot tell", submit a LaunchError
+and stop a RayTimeout, each within its timeout; never a held API thread. The hanging dashboard is a socket that accepts connections and never answers (a
 stopped head or a partitioned network looks the same to a client); Ray's job SDK is the real one."""
 from __future__ import annotations
 
 import socket
 import time
 
-from services.launcher import RayJobLauncher
+import pytest
+
+from services.launcher import LaunchError, RayJobLauncher, RayTimeout
 
 
 def test_a_hanging_dashboard_is_cannot_tell_in_time_and_stuck_calls_are_bounded():
     with socket.socket() as server:
         server.bind(("127.0.0.1", 0))
         server.listen(16)  # the kernel completes the handshakes; nothing ever reads or replies
-        launcher = RayJobLauncher(f"http://127.0.0.1:{server.getsockname()[1]}", {}, status_timeout_s=0.5,
-                                  status_calls=2)
+        launcher = RayJobLauncher(f"http://127.0.0.1:{server.getsockname()[1]}", {}, timeout_s=0.5, calls=2)
         for n in (1, 2):
             started = time.monotonic()
             assert launcher.status(f"qsgrpo-hung-{n}") is None
             assert 0.5 <= time.monotonic() - started < 3.0
         started = time.monotonic()
         assert launcher.status("qsgrpo-hung-3") is None  # both earlier calls still wait: no third thread
+        assert time.monotonic() - started < 0.2
+
+
+def test_a_hanging_dashboard_fails_a_submission_and_a_stop_in_time():
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(16)
+        launcher = RayJobLauncher(f"http://127.0.0.1:{server.getsockname()[1]}", {}, timeout_s=0.5, calls=4)
+        started = time.monotonic()
+        with pytest.raises(LaunchError, match="did not answer in 0.5 s"):
+            launcher.submit("job1", "qsgrpo-hung-job1-1", resume=False, name="hung")
+        with pytest.raises(RayTimeout, match="did not answer in 0.5 s"):
+            launcher.stop("qsgrpo-hung-job1-1")
+        assert time.monotonic() - started < 3.0
+        for n in (2, 3):  # with the two calls above still stuck, four in all
+            with pytest.raises(LaunchError):
+                launcher.submit(f"job{n}", f"qsgrpo-hung-job{n}-1", resume=False, name="hung")
+        started = time.monotonic()
+        with pytest.raises(LaunchError, match="still waiting"):  # no fifth thread
+            launcher.submit("job4", "qsgrpo-hung-job4-1", resume=False, name="hung")
         assert time.monotonic() - started < 0.2
