@@ -1,7 +1,10 @@
-"""The job driver: `python -m services.driver --job-id ID [--resume]`, one process per job.
+"""The job driver: `python -m services.driver --job-id ID [--submission-id SID] [--resume]`, one
+process per job.
 
 It reads the job's config from the registry, marks the job `running` (only if it is still
-`queued`: a job cancelled before its driver started is left alone), and calls the training entry
+`queued`, and, given `--submission-id`, still the registry's current submission: a job cancelled
+before its driver started is left alone, and so is the driver of an earlier attempt that starts
+late, after a cancel that could not stop it and a resume), and calls the training entry
 (`QSGRPO_TRAINING_ENTRY`, default `qsgrpo.run:run_training`) with callbacks that
 - `on_iteration(step, metrics)`: append the metrics to the registry and set one Ray Gauge per
   metric (`qsgrpo_<name>`, tagged with the job id and name; exported as `ray_qsgrpo_<name>` by the
@@ -113,12 +116,17 @@ def error_text(exc: BaseException) -> str:
 
 
 def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool, redis_url: str,
-            metrics_sink: RayMetrics | None = None) -> int:
-    """Run job `job_id` to a recorded end state; returns the process exit code."""
+            metrics_sink: RayMetrics | None = None, submission_id: str | None = None) -> int:
+    """Run job `job_id` to a recorded end state; returns the process exit code. With `submission_id`,
+    only while the registry names that submission (module docstring)."""
     record = registry.get(job_id)
     config = job_config(record.config, redis_url)
-    if not registry.transition(job_id, ["queued"], "running", started_at=time.time(), driver_pid=os.getpid()):
-        log.warning("job %s is %s, not queued: not starting", job_id, registry.get(job_id).state)
+    where = {"submission_id": submission_id} if submission_id is not None else None
+    if not registry.transition(job_id, ["queued"], "running", where=where, started_at=time.time(),
+                               driver_pid=os.getpid()):
+        now = registry.get(job_id)
+        log.warning("job %s is %s with submission %s; this driver (submission %s) is not starting", job_id,
+                    now.state, now.submission_id, submission_id)
         return 0
 
     def on_iteration(step: int, metrics: dict[str, Any]) -> None:
@@ -153,6 +161,7 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
 def main(argv: list[str] | None = None, settings: Settings | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.driver", description=__doc__.splitlines()[0])
     parser.add_argument("--job-id", required=True, help="Registry id of the job to run.")
+    parser.add_argument("--submission-id", help="Start only while the registry names this submission.")
     parser.add_argument("--resume", action="store_true", help="Continue from the last checkpoint.")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -162,7 +171,7 @@ def main(argv: list[str] | None = None, settings: Settings | None = None) -> int
     train = load_entry(settings.training_entry)
     sink = connect_ray_metrics(record.id, record.name)
     return run_job(registry, args.job_id, train, resume=args.resume, redis_url=settings.redis_url,
-                   metrics_sink=sink)
+                   metrics_sink=sink, submission_id=args.submission_id)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
 `JobService` is what the routes delegate to. It owns the job lifecycle rules:
 - submit: the registry gets a `queued` record, then a launcher starts `python -m services.driver
-  --job-id ID` (the driver marks the job `running` itself); a failed submission marks it `failed`.
+  --job-id ID --submission-id SID` (the driver marks the job `running` itself, only while SID is
+  the job's current submission); a failed submission marks it `failed`.
 - cancel: sets the registry's cancel flag, which the driver polls between iterations (the loop
   then returns early and the driver marks `cancelled`). A job still `queued` is stopped and marked
   `cancelled` at once; `force=True` also stops a running driver (SIGTERM; the driver records it).
@@ -73,8 +74,9 @@ class Launcher(Protocol):
         """The driver's state, or None where the launcher cannot tell."""
 
 
-def driver_command(job_id: str, resume: bool) -> list[str]:
-    return ["python", "-m", "services.driver", "--job-id", job_id, *(["--resume"] if resume else [])]
+def driver_command(job_id: str, submission_id: str, resume: bool) -> list[str]:
+    return ["python", "-m", "services.driver", "--job-id", job_id, "--submission-id", submission_id,
+            *(["--resume"] if resume else [])]
 
 
 def driver_env(settings: Settings) -> dict[str, str]:
@@ -148,7 +150,7 @@ class RayJobLauncher:
     def submit(self, job_id: str, submission_id: str, *, resume: bool, name: str) -> None:
         try:
             self._call(f"submit {submission_id}", lambda: self._jobs().submit_job(
-                entrypoint=" ".join(driver_command(job_id, resume)),
+                entrypoint=" ".join(driver_command(job_id, submission_id, resume)),
                 submission_id=submission_id,
                 runtime_env={"env_vars": self._env},
                 metadata={"qsgrpo_job_id": job_id, "job_name": name, "resume": str(resume).lower()},
@@ -202,7 +204,7 @@ class SubprocessLauncher:
 
     def submit(self, job_id: str, submission_id: str, *, resume: bool, name: str) -> None:
         self._log_dir.mkdir(parents=True, exist_ok=True)
-        command = [sys.executable, *driver_command(job_id, resume)[1:]]
+        command = [sys.executable, *driver_command(job_id, submission_id, resume)[1:]]
         with open(self._log_dir / f"{submission_id}.log", "ab") as out:
             try:
                 self._procs[submission_id] = subprocess.Popen(

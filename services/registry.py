@@ -51,8 +51,13 @@ for i = 3, 2 + n do
   if ARGV[i] == state then allowed = true end
 end
 if not allowed then return 0 end
+local first = 4 + n
+local w = tonumber(ARGV[3 + n])
+for i = first, first + 2 * w - 1, 2 do
+  if redis.call('HGET', KEYS[1], ARGV[i]) ~= ARGV[i + 1] then return 0 end
+end
 redis.call('HSET', KEYS[1], '_op', ARGV[1])
-for i = 3 + n, #ARGV, 2 do
+for i = first + 2 * w, #ARGV, 2 do
   redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1])
 end
 return 1
@@ -187,12 +192,15 @@ class JobRegistry:
 
         return [self._decode(raw) for raw in self._call(read) if raw]
 
-    def transition(self, job_id: str, from_states: Iterable[str], to_state: JobState, **fields: Any) -> bool:
-        """Set `state = to_state` (and `fields`) iff the job is in `from_states`; False otherwise."""
+    def transition(self, job_id: str, from_states: Iterable[str], to_state: JobState, *,
+                   where: dict[str, Any] | None = None, **fields: Any) -> bool:
+        """Set `state = to_state` (and `fields`) iff the job is in `from_states` and each field named
+        in `where` holds its value; False otherwise."""
         allowed = [json.dumps(s) for s in from_states]
+        conditions = _encode(where or {})
         changes = _encode({"state": to_state, "updated_at": time.time(), **fields})
-        args = [uuid.uuid4().hex, len(allowed), *allowed]
-        for name, value in changes.items():
+        args = [uuid.uuid4().hex, len(allowed), *allowed, len(conditions)]
+        for name, value in [*conditions.items(), *changes.items()]:
             args += [name, value]
         result = self._call(lambda: self._transition_script(keys=[self._job_key(job_id)], args=args))
         if result == -1:

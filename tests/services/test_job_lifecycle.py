@@ -108,6 +108,32 @@ def test_a_read_between_requeue_and_relaunch_does_not_fail_the_resumed_job(servi
     assert (resumed.state, resumed.submission_id, resumed.error) == ("queued", f"qsgrpo-racy-{job.id}-2", None)
 
 
+def test_an_earlier_attempts_driver_starting_late_leaves_the_resumed_job_to_its_own(service, redis_server):
+    """A cancel whose stop did not take (an API restart forgot the child, `stop_job` failed) leaves
+    attempt 1's driver on its way after the job is `cancelled`. Resumed before that driver got to its
+    start, the job is `queued` again: before, whichever driver came first took it, so the stale one
+    (no --resume: it would delete the checkpoints to resume from) trained while the resumed
+    attempt's driver exited and the job was then marked failed. Now a driver starts only while the
+    registry names its own submission."""
+    from services.driver import run_job
+
+    job = _submit(service, "late")
+    first = job.submission_id
+    service.launcher.stop = lambda submission_id, driver_pid=None: None  # the stop does not take
+    assert service.cancel(job.id).state == "cancelled"
+    second = service.resume(job.id).submission_id
+    runs: list[bool] = []
+
+    def train(config, *, resume, on_iteration, should_stop):
+        runs.append(resume)
+        return {"state": "succeeded"}
+
+    assert run_job(service.registry, job.id, train, resume=False, redis_url=redis_server, submission_id=first) == 0
+    assert runs == [] and service.registry.get(job.id).state == "queued"  # the stale driver did not start
+    assert run_job(service.registry, job.id, train, resume=True, redis_url=redis_server, submission_id=second) == 0
+    assert runs == [True] and service.registry.get(job.id).state == "succeeded"
+
+
 def test_a_submission_the_cluster_has_no_record_of_fails_a_running_job_but_not_a_queued_one(service):
     from services.launcher import UNKNOWN
 

@@ -51,6 +51,18 @@ def test_transitions_are_compare_and_set(registry):
         registry.transition("missing", ["queued"], "running")
 
 
+def test_a_transition_can_require_field_values(registry):
+    job = _job(registry)
+    registry.update(job.id, submission_id="qsgrpo-a-2")
+    assert not registry.transition(job.id, ["queued"], "running", where={"submission_id": "qsgrpo-a-1"}, driver_pid=7)
+    assert (registry.get(job.id).state, registry.get(job.id).driver_pid) == ("queued", None)  # nothing written
+    assert registry.transition(job.id, ["queued"], "running", where={"submission_id": "qsgrpo-a-2"}, driver_pid=8)
+    assert (registry.get(job.id).state, registry.get(job.id).driver_pid) == ("running", 8)
+    registry.update(job.id, submission_id=None)
+    assert not registry.transition(job.id, ["running"], "failed", where={"submission_id": "qsgrpo-a-2"})
+    assert registry.transition(job.id, ["running"], "failed", where={"submission_id": None})
+
+
 class _ReplyLost:
     """Runs the real script, then raises as if the connection dropped before the reply arrived."""
 
