@@ -11,9 +11,10 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 Benchmark = Literal["navsim", "nuscenes"]
+TOY_MAX_POSITIONS = 1024  # `policy.toymodel.ModelSize.max_positions` of every preset (not imported: transformers)
 
 
 class _Section(BaseModel):
@@ -112,12 +113,12 @@ class JobConfig(_Section):
     evaluate: bool = Field(True, description="Greedy evaluation before and after post-training.")
     eval_samples: int = Field(64, ge=0, le=100_000, description="Held-out samples in each evaluation.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig)
-    data: DataConfig = Field(default_factory=DataConfig)
+    data: DataConfig = Field(default_factory=DataConfig, validate_default=True)
     search: SearchConfig = Field(default_factory=SearchConfig)
     group: GroupConfig = Field(default_factory=GroupConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
     buffer: BufferConfig = Field(default_factory=BufferConfig)
-    engine: EngineSettings = Field(default_factory=EngineSettings)
+    engine: EngineSettings = Field(default_factory=EngineSettings, validate_default=True)
     ray: RayConfig = Field(default_factory=RayConfig)
 
     @field_validator("reward")
@@ -127,6 +128,28 @@ class JobConfig(_Section):
 
         if value is not None and value not in REWARDS:
             raise ValueError(f"unknown reward {value!r}; registered: {sorted(REWARDS)}")
+        return value
+
+    @field_validator("data")
+    @classmethod
+    def _own_policy_brings_its_hard_split(cls, value: DataConfig, info: ValidationInfo) -> DataConfig:
+        """Hard samples are selected from the toy train split by the toy policy's greedy results (SPEC
+        7); a job on its own `policy.model_path` names them (before, such a job failed at its start)."""
+        policy = info.data.get("policy")
+        if policy is not None and policy.model_path is not None and value.hard_split is None:
+            raise ValueError("data.hard_split is required when policy.model_path is set (hard samples are "
+                             "only selected for the toy policy)")
+        return value
+
+    @field_validator("engine")
+    @classmethod
+    def _toy_engine_fits_the_toy_model(cls, value: EngineSettings, info: ValidationInfo) -> EngineSettings:
+        """vLLM refuses a `max_model_len` beyond the model's positions when the engine starts, after the
+        build; a toy policy's are known here."""
+        policy = info.data.get("policy")
+        if policy is not None and policy.model_path is None and value.max_model_len > TOY_MAX_POSITIONS:
+            raise ValueError(f"engine.max_model_len = {value.max_model_len} is beyond the toy policy's "
+                             f"{TOY_MAX_POSITIONS} positions")
         return value
 
     @model_validator(mode="after")

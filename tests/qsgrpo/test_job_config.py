@@ -1,4 +1,5 @@
-"""JobConfig.hq_threshold: delta_hq is a threshold on the reward the job trains on (SPEC 1)."""
+"""JobConfig: delta_hq is a threshold on the reward the job trains on (SPEC 1); settings that could
+only fail once the job has started are refused here."""
 from __future__ import annotations
 
 import pytest
@@ -24,3 +25,25 @@ def test_a_reward_without_a_spec_threshold_needs_one_set(monkeypatch):
     with pytest.raises(ValidationError, match="buffer.hq_threshold"):
         JobConfig.model_validate({"reward": "lane_keeping"})
     assert JobConfig.model_validate({"reward": "lane_keeping", "buffer": {"hq_threshold": 1.5}}).hq_threshold == 1.5
+
+
+def test_an_own_policy_needs_its_hard_split():
+    with pytest.raises(ValidationError, match="data.hard_split is required") as refused:
+        JobConfig.model_validate({"policy": {"model_path": "models/sft"}})
+    assert [e["loc"] for e in refused.value.errors()] == [("data",)]
+    JobConfig.model_validate({"policy": {"model_path": "models/sft"}, "data": {"hard_split": "hard.jsonl"}})
+    JobConfig.model_validate({"data": {"max_hard_samples": 4}})  # the toy policy selects its own
+
+
+def test_a_toy_engine_cannot_be_longer_than_the_toy_model():
+    from policy.toymodel import MODEL_SIZES
+
+    from qsgrpo.config import TOY_MAX_POSITIONS
+
+    assert {size.max_positions for size in MODEL_SIZES.values()} == {TOY_MAX_POSITIONS}
+    with pytest.raises(ValidationError, match="beyond the toy policy's 1024 positions") as refused:
+        JobConfig.model_validate({"policy": {"preset": "tiny"}, "engine": {"max_model_len": 4096}})
+    assert [e["loc"] for e in refused.value.errors()] == [("engine",)]
+    assert JobConfig.model_validate({"engine": {"max_model_len": 1024}}).engine.max_model_len == 1024
+    own = {"policy": {"model_path": "models/sft"}, "data": {"hard_split": "h.jsonl"}, "engine": {"max_model_len": 4096}}
+    assert JobConfig.model_validate(own).engine.max_model_len == 4096  # an own model's length is its own

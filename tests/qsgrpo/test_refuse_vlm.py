@@ -11,7 +11,8 @@ from tests.learner.tiny_vlm import tiny_qwen2_vl
 
 def test_a_vlm_checkpoint_is_refused_at_job_start(tmp_path, monkeypatch):
     tiny_qwen2_vl().config.save_pretrained(tmp_path)  # AutoConfig is all the check reads
-    job = JobConfig.model_validate({"policy": {"model_path": str(tmp_path)}, "out_dir": str(tmp_path / "out")})
+    job = JobConfig.model_validate({"policy": {"model_path": str(tmp_path)}, "out_dir": str(tmp_path / "out"),
+                                    "data": {"hard_split": str(tmp_path / "hard.jsonl")}})
     import qsgrpo.run
 
     def no_engine(*args, **kwargs):

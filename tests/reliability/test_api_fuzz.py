@@ -203,7 +203,8 @@ ADVERSARIAL = [
     (b'{"optim": {"max_grad_norm": Infinity}}', ("body", "optim", "max_grad_norm")),
     (b'{"data": {"l2_threshold": Infinity}}', ("body", "data", "l2_threshold")),
     (b'{"optim": {"lr": NaN}}', ("body", "optim", "lr")),
-    (b'{"policy": {"model_path": "~no-such-user-q/x"}}', ("body", "policy", "model_path")),
+    (b'{"policy": {"model_path": "~no-such-user-q/x"}, "data": {"hard_split": "h.jsonl"}}',
+     ("body", "policy", "model_path")),
     (b'{"policy": {"cache_dir": "' + b"c" * 300 + b'"}}', ("body", "policy", "cache_dir")),
     (b'{"out_dir": "' + b"a/" * 600 + b'"}', ("body", "out_dir")),
 ]

@@ -37,6 +37,8 @@ def _locs(reply) -> list[tuple]:
     ({"mode": "ppo"}, ("body", "mode"), "literal_error"),
     ({"name": "a b;rm"}, ("body", "name"), "string_pattern_mismatch"),
     ({"reward": "no_such_reward"}, ("body", "reward"), "value_error"),
+    ({"policy": {"model_path": "models/sft"}}, ("body", "data"), "value_error"),  # no hard_split: failed at start
+    ({"engine": {"max_model_len": 4096}}, ("body", "engine"), "value_error"),  # beyond the toy's 1024 positions
 ])
 def test_malformed_config_is_422_naming_the_field(live, body, loc, kind):
     with live.client() as client:
@@ -80,7 +82,8 @@ def test_paths_outside_the_data_root_are_422(live, tmp_path):
     cases = [
         ({"out_dir": "/etc/qsgrpo"}, ("body", "out_dir")),
         ({"out_dir": "jobs/../../x"}, ("body", "out_dir")),
-        ({"policy": {"model_path": "escape/model"}}, ("body", "policy", "model_path")),
+        ({"policy": {"model_path": "escape/model"}, "data": {"hard_split": "hard.jsonl"}},
+         ("body", "policy", "model_path")),
         ({"policy": {"cache_dir": str(outside)}}, ("body", "policy", "cache_dir")),
         ({"data": {"hard_split": "../hard.jsonl"}}, ("body", "data", "hard_split")),
         ({"buffer": {"backend": "redis", "url": "redis://10.0.0.1:6379/0"}}, ("body", "buffer", "url")),
