@@ -176,8 +176,9 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
     start = resume_step(job, learner, snapshot) if resume else 0
     if start:
         rollouts.push_weights(learner.export_weights(), learner.version)
-    elif rollouts.buffer is not None:
+    elif rollouts.buffer is not None and not resume:
         rollouts.buffer.clear()  # a fresh job starts with B(xi) empty for every sample (Algorithm 1)
+    # A resume keeps the Redis entries found so far, also one from before the first checkpoint.
     evaluations = {}
     if job.evaluate and start == 0:
         evaluations["before"] = evaluate_sets(job, engine, tokenizer, data_dir, "before")

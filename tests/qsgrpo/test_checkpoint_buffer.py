@@ -63,3 +63,33 @@ def test_a_checkpoint_without_entries_empties_the_buffer_and_says_so(job, caplog
     assert len(buffer) == 0
     assert "holds no buffer entries" in caplog.text
 
+
+
+def test_a_redis_job_resumed_before_its_first_checkpoint_keeps_its_entries(redis_server, tmp_path, monkeypatch):
+    """deploy/README: a crashed driver or a resumed job keeps the entries found so far. Before, a
+    resume that found no checkpoint (the toy job checkpoints every 5 iterations) started like a fresh
+    job and cleared the buffer; a fresh run still does. The policy, engine and loop are stand-ins
+    (not under test); the buffer is a real RedisBuffer."""
+    import qsgrpo.run as run
+    from buffer.redis_buffer import RedisBuffer
+
+    job = load_config(overrides={"out_dir": str(tmp_path / "run"), "evaluate": False, "buffer.backend": "redis",
+                                 "buffer.url": redis_server, "buffer.namespace": "job-early"})
+    buffer = RedisBuffer.from_url(redis_server, "job-early", job.hq_threshold)
+
+    class Rollouts:  # what run_training asks of the rollouts, over the real buffer
+        def __init__(self):
+            self.buffer = buffer
+
+        def buffer_size(self):
+            return len(buffer)
+
+    monkeypatch.setattr(run, "prepare_job", lambda job, progress=False: run.JobPieces(
+        None, None, None, None, [], Rollouts(), make_learner(), []))
+    monkeypatch.setattr(run, "train", lambda *args, **kwargs: {"state": "succeeded", "step": job.iterations})
+    buffer.offer(entry("found-before-the-crash", 2.3))
+    resumed = run.run_training(job, resume=True)
+    assert resumed["resumed_from"] == 0 and resumed["buffer_size"] == 1
+    assert set(by_id(buffer)) == {"found-before-the-crash"}
+    assert run.run_training(job)["buffer_size"] == 0  # a fresh run starts with B(xi) empty (Algorithm 1)
+    buffer.clear()
