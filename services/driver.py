@@ -129,8 +129,12 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
                     now.state, now.submission_id, submission_id)
         return 0
 
+    recorded: list[int] = []
+
     def on_iteration(step: int, metrics: dict[str, Any]) -> None:
-        registry.record_iteration(job_id, step, metrics)
+        # The first step this driver records drops any later ones: a resume redoes them from its checkpoint.
+        registry.record_iteration(job_id, step, metrics, drop_later=not recorded)
+        recorded.append(step)
         if metrics_sink is not None:
             try:
                 metrics_sink.emit(step, jsonable(metrics))

@@ -214,8 +214,10 @@ class JobRegistry:
             raise JobNotFound(job_id)
         self._call(lambda: self._client.hset(key, mapping=_encode({**fields, "updated_at": time.time()})))
 
-    def record_iteration(self, job_id: str, step: int, metrics: dict[str, Any]) -> None:
+    def record_iteration(self, job_id: str, step: int, metrics: dict[str, Any], drop_later: bool = False) -> None:
         """Store iteration `step`'s metrics in the series and as the job's latest step and metrics.
+        `drop_later`: also remove the series' steps after `step` (a resumed driver's first iteration:
+        those came from the attempt whose work after its last checkpoint was thrown away).
 
         Non-finite floats are stored as null (JSON has no NaN); numpy/torch scalars as numbers.
         """
@@ -223,7 +225,10 @@ class JobRegistry:
         entry = {"step": step, **jsonable(metrics)}
 
         def write() -> None:
+            later = [k for k in self._client.hkeys(f"{key}:metrics") if int(_text(k)) > step] if drop_later else []
             pipe = self._client.pipeline(transaction=True)
+            if later:
+                pipe.hdel(f"{key}:metrics", *later)
             pipe.hset(f"{key}:metrics", str(step), json.dumps(entry, allow_nan=False))
             pipe.hset(key, mapping=_encode({"step": step, "metrics": entry, "updated_at": time.time()}))
             pipe.execute()

@@ -134,6 +134,28 @@ def test_an_earlier_attempts_driver_starting_late_leaves_the_resumed_job_to_its_
     assert runs == [True] and service.registry.get(job.id).state == "succeeded"
 
 
+def test_a_resumed_driver_drops_the_series_steps_its_checkpoint_throws_away(service, redis_server):
+    """Attempt 1 recorded steps 1-4 and died; its last checkpoint was step 2, so the resumed run redoes
+    3 and 4 (metrics.jsonl is cut back the same way, qsgrpo.loop.resume_step). Before, the series
+    kept attempt 1's steps 3 and 4 until they were redone, and for good if the resumed run stopped first."""
+    from services.driver import run_job
+
+    job = _submit(service, "redo")
+    for step in (1, 2, 3, 4):
+        service.registry.record_iteration(job.id, step, {"attempt": 1})
+    service.registry.transition(job.id, ["queued"], "failed")
+    resumed = service.resume(job.id)
+
+    def train(config, *, resume, on_iteration, should_stop):  # resumes from step 2, is cancelled after 3
+        on_iteration(3, {"attempt": 2})
+        return {"state": "cancelled", "step": 3}
+
+    run_job(service.registry, job.id, train, resume=True, redis_url=redis_server, submission_id=resumed.submission_id)
+    series = service.registry.metrics(job.id)
+    assert [(e["step"], e["attempt"]) for e in series] == [(1, 1), (2, 1), (3, 2)]
+    assert service.registry.get(job.id).step == 3
+
+
 def test_a_submission_the_cluster_has_no_record_of_fails_a_running_job_but_not_a_queued_one(service):
     from services.launcher import UNKNOWN
 

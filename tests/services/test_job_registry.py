@@ -96,6 +96,8 @@ def test_iteration_metrics_form_an_ordered_series_and_replays_overwrite(registry
     assert series[0] == {"step": 1, "reward_mean": 0.1, "loss": None}  # NaN is stored as null
     latest = registry.get(job.id)
     assert latest.step == 2 and latest.metrics == series[1]
+    registry.record_iteration(job.id, 2, {"reward_mean": 0.3}, drop_later=True)  # a resumed driver's first step
+    assert [e["step"] for e in registry.metrics(job.id)] == [1, 2] and registry.metrics(job.id)[1]["reward_mean"] == 0.3
 
 
 def test_cancel_flag(registry):
