@@ -207,11 +207,14 @@ class SubprocessLauncher:
         command = [sys.executable, *driver_command(job_id, submission_id, resume)[1:]]
         with open(self._log_dir / f"{submission_id}.log", "ab") as out:
             try:
-                self._procs[submission_id] = subprocess.Popen(
-                    command, env=subprocess_env(self._env), cwd=PROJECT_ROOT,
-                    stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+                proc = subprocess.Popen(command, env=subprocess_env(self._env), cwd=PROJECT_ROOT,
+                                        stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
             except OSError as exc:
                 raise LaunchError(f"could not start the driver: {exc}") from exc
+        self._procs[submission_id] = proc
+        # Reaped as soon as it exits: `status` polls only active jobs, and a driver that records its
+        # own end stays a zombie otherwise. The exit code stays on `proc` for `status`.
+        threading.Thread(target=proc.wait, name=f"reap-{submission_id}", daemon=True).start()
 
     def stop(self, submission_id: str, driver_pid: int | None = None) -> None:
         proc = self._procs.get(submission_id)

@@ -202,6 +202,11 @@ def test_subprocess_launcher_runs_and_cancels_jobs_without_ray(api_factory):
     assert [e["step"] for e in series] == [1, 2, 3] and done["submission_id"] == f"qsgrpo-no-ray-{done_id}-1"
     assert cancelled["state"] == "cancelled" and cancelled["step"] < 500
     assert (local.data_root / "logs" / f"{done['submission_id']}.log").exists()
+    for pid in (done["driver_pid"], cancelled["driver_pid"]):  # reaped, not left as zombies of the API
+        deadline = time.monotonic() + 10
+        while os.path.exists(f"/proc/{pid}"):
+            assert time.monotonic() < deadline, open(f"/proc/{pid}/status").read().splitlines()[:3]
+            time.sleep(0.1)
 
 
 def test_subprocess_drivers_outlive_an_api_restart_and_are_still_tracked_by_their_pid(api_factory):
