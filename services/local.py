@@ -213,7 +213,9 @@ def start_all(args: argparse.Namespace) -> tuple[list[Child], dict[str, str]]:
     secret = {"api": os.environ.get("QSGRPO_API_TOKEN") or secrets.token_urlsafe(24),
               "ray": os.environ.get("RAY_AUTH_TOKEN") or secrets.token_hex(16),
               "redis": secrets.token_hex(16)}
-    ray_env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secret["ray"]}
+    # Never the API token: Ray's job supervisor gives its own environment to every driver and actor.
+    ray_env = {**{k: v for k, v in os.environ.items() if k != "QSGRPO_API_TOKEN"},
+               "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secret["ray"]}
     ray_env.setdefault("RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S", "5")
     children: list[Child] = []
     try:

@@ -38,17 +38,36 @@ def _read_banner(proc: subprocess.Popen, timeout_s: float) -> str:
     return text
 
 
+def _processes_with(entry: bytes, but_not: bytes) -> list[tuple[bytes, bytes]]:
+    """(cmdline, environ) of this user's processes whose environment holds `entry`, except those
+    whose command line holds `but_not` (here: the API and the launcher, which hold the API token)."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            environ, cmdline = (proc / "environ").read_bytes(), (proc / "cmdline").read_bytes()
+        except OSError:  # not a process, gone, or not ours
+            continue
+        if entry in environ.split(b"\0") and but_not not in cmdline:
+            found.append((cmdline, environ))
+    return found
+
+
 def test_local_stack_starts_serves_and_stops(tmp_path):
     api_port, dash_port, redis_port = free_port(), free_port(), free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.local", "--data-dir", str(tmp_path / "data"), "--api-port", str(api_port),
          "--dashboard-port", str(dash_port), "--redis-port", str(redis_port), "--num-cpus", "1"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
-        env={"PATH": "/usr/bin:/bin", "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0", "HOME": str(tmp_path)})
+        env={"PATH": "/usr/bin:/bin", "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0", "HOME": str(tmp_path),
+             "QSGRPO_API_TOKEN": "exported-api-token"})
     try:
         banner = _read_banner(proc, timeout_s=120)
         token = re.search(r"^API token\s+(\S+)$", banner, re.M).group(1)
         ray_token = re.search(r"\(token: (\w+)\)", banner).group(1)
+        assert token == "exported-api-token"  # the README: export it to keep one token across runs
+        ray_processes = _processes_with(f"RAY_AUTH_TOKEN={ray_token}".encode(), but_not=b"services")
+        assert ray_processes and not [c for c, env in ray_processes if b"QSGRPO_API_TOKEN=" in env], \
+            "the Ray head (whose environment every driver and actor gets) holds the API token"
         assert f"http://127.0.0.1:{api_port}" in banner and f"http://127.0.0.1:{dash_port}" in banner
         assert "curl -s -X POST" in banner and '"preset": "tiny"' in banner
         base = f"http://127.0.0.1:{api_port}"
