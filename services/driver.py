@@ -11,7 +11,8 @@ late, after a cancel that could not stop it and a resume), and calls the trainin
   Ray metrics agent for the dashboard's Prometheus/Grafana), when running under Ray;
 - `should_stop()`: read the job's cancel flag, so a cancel stops the loop between iterations.
 It then records `succeeded` (with the loop's summary), `cancelled`, or `failed` with the error,
-and (under Ray) waits one metrics export interval so the last values reach the dashboard.
+and (under Ray) waits 1.5 metrics export intervals so the last values reach the dashboard, whatever
+the end (a failed or cancelled job's last iterations are what its dashboard is looked at for).
 SIGTERM (Ray's `stop_job`, `docker stop`) becomes SystemExit, so a stopped driver still records
 `cancelled` (if a cancel was asked for) or `failed`. A job's Redis buffer uses the service's Redis:
 `buffer.url` is filled in from `QSGRPO_REDIS_URL` here, never taken from the body.
@@ -65,7 +66,7 @@ class RayMetrics:
             self._gauges[key].set(float(value), tags=self._tags)
 
     def flush(self) -> None:
-        """Wait one export interval (Ray exports gauges every `metrics_report_interval_ms`, at least
+        """Wait 1.5 export intervals (Ray exports gauges every `metrics_report_interval_ms`, at least
         1 s) so the last iteration's values leave this process before it exits."""
         import ray
 
@@ -145,6 +146,16 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
         return registry.cancel_requested(job_id)
 
     try:
+        return _train_and_record(registry, job_id, train, config, resume, on_iteration, should_stop)
+    finally:
+        if metrics_sink is not None and recorded:
+            metrics_sink.flush()
+
+
+def _train_and_record(registry: JobRegistry, job_id: str, train: TrainFn, config: JobConfig, resume: bool,
+                      on_iteration: Callable[[int, dict], None], should_stop: Callable[[], bool]) -> int:
+    """`train`, then its end state in the registry; the exit code."""
+    try:
         with sigterm_as_exit():
             summary = train(config, resume=resume, on_iteration=on_iteration, should_stop=should_stop)
     except BaseException as exc:  # noqa: BLE001 - every way out is recorded, SystemExit included
@@ -157,8 +168,6 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
     summary = jsonable(dict(summary or {}))
     state = "cancelled" if summary.get("state") == "cancelled" else "succeeded"
     registry.transition(job_id, ["running"], state, summary=summary, finished_at=time.time())
-    if metrics_sink is not None:
-        metrics_sink.flush()
     return 0
 
 

@@ -156,6 +156,32 @@ def test_a_resumed_driver_drops_the_series_steps_its_checkpoint_throws_away(serv
     assert service.registry.get(job.id).step == 3
 
 
+def test_a_failed_jobs_last_metrics_are_flushed_to_ray_too(service, redis_server):
+    """The driver waits for Ray's metrics export before it exits (deploy/README); before, only after a
+    success, so a failed job's dashboard lost the iterations before its failure. The sink stands in
+    for Ray's metrics agent (a different component); `RayMetrics.flush` is the wait."""
+    from services.driver import run_job
+
+    class Sink:
+        def __init__(self):
+            self.calls: list[str] = []
+
+        def emit(self, step, metrics):
+            self.calls.append(f"emit {step}")
+
+        def flush(self):
+            self.calls.append("flush")
+
+    def train(config, *, resume, on_iteration, should_stop):
+        on_iteration(1, {"reward_mean": 0.5})
+        raise RuntimeError("out of memory")
+
+    job, sink = _submit(service, "dies"), Sink()
+    assert run_job(service.registry, job.id, train, resume=False, redis_url=redis_server, metrics_sink=sink,
+                   submission_id=job.submission_id) == 1
+    assert service.registry.get(job.id).state == "failed" and sink.calls == ["emit 1", "flush"]
+
+
 def test_a_submission_the_cluster_has_no_record_of_fails_a_running_job_but_not_a_queued_one(service):
     from services.launcher import UNKNOWN
 
