@@ -81,7 +81,7 @@ class RayConfig(_Section):
     cpus_per_actor: float = Field(1.0, ge=0, le=256, description="CPUs declared on each rollout actor.")
     gpus_per_actor: float = Field(0.0, ge=0, le=8, description="GPUs declared on each rollout actor.")
     learner_cpus: float = Field(1.0, ge=0, le=256, description="CPUs declared on the learner actor.")
-    learner_gpus: float = Field(0.0, ge=0, le=8, description="GPUs declared on the learner actor.")
+    learner_gpus: float = Field(0.0, ge=0, le=8, description="GPUs declared on the learner actor (its model stays on the CPU: deploy/README.md).")
     max_actor_restarts: int = Field(3, ge=0, le=100, description="Restarts of a dead rollout actor before the job fails.")
 
 
