@@ -113,7 +113,8 @@ def resume_step(job: JobConfig, learner, snapshot_buffer: HighQualityBuffer | No
     """Restore the newest checkpoint of `job.out_dir` into the learner, and into `snapshot_buffer`
     (cleared first) the buffer entries it holds; the step to continue from."""
     path = latest_checkpoint(job.out_dir)
-    if path is None:
+    if path is None:  # nothing to continue from: the run starts over, and so does its series
+        drop_metrics_after(job.out_dir, 0)
         return 0
     meta = load_checkpoint(path, learner)
     if snapshot_buffer is not None:
@@ -124,9 +125,21 @@ def resume_step(job: JobConfig, learner, snapshot_buffer: HighQualityBuffer | No
                         "empty, and the resumed job searches samples the interrupted one had cached", path)
         else:
             snapshot_buffer.offer_many(entries)
-    # Drop metric rows of iterations after the checkpoint: they will be run again.
-    metrics_path = Path(job.out_dir) / "metrics.jsonl"
-    if metrics_path.exists():
-        rows = [r for r in metrics_path.read_text().splitlines() if r and json.loads(r)["step"] <= meta["step"]]
-        metrics_path.write_text("".join(r + "\n" for r in rows))
+    drop_metrics_after(job.out_dir, int(meta["step"]))  # those iterations will be run again
     return int(meta["step"])
+
+
+def drop_metrics_after(out_dir: str | Path, step: int) -> None:
+    """Keep the rows of `out_dir/metrics.jsonl` up to `step`. A row cut short (the process died while
+    appending it) is dropped too: only the last row can be, and it is always after the checkpoint."""
+    metrics_path = Path(out_dir) / "metrics.jsonl"
+    if not metrics_path.exists():
+        return
+    kept = []
+    for row in metrics_path.read_text().splitlines():
+        try:
+            if json.loads(row)["step"] <= step:
+                kept.append(row)
+        except (ValueError, KeyError, TypeError):
+            log.warning("dropping a metrics row that does not parse: %.80r", row)
+    metrics_path.write_text("".join(r + "\n" for r in kept))

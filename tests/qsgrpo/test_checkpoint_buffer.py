@@ -93,3 +93,30 @@ def test_a_redis_job_resumed_before_its_first_checkpoint_keeps_its_entries(redis
     assert set(by_id(buffer)) == {"found-before-the-crash"}
     assert run.run_training(job)["buffer_size"] == 0  # a fresh run starts with B(xi) empty (Algorithm 1)
     buffer.clear()
+
+
+def _write_rows(out_dir, lines):
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    (Path(out_dir) / "metrics.jsonl").write_text("".join(line + "\n" for line in lines))
+
+
+def _steps(out_dir):
+    import json
+
+    return [json.loads(r)["step"] for r in (Path(out_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_a_resume_without_a_checkpoint_starts_its_metrics_over(job):
+    """A crash before the first checkpoint (checkpoint_every 5, iterations 1-4): the resumed run starts at
+    step 0 and appends its rows again. Before, metrics.jsonl then read 1, 2, 3, 1, 2, 3, 4."""
+    _write_rows(job.out_dir, ['{"step": 1}', '{"step": 2}', '{"step": 3}'])
+    assert resume_step(job, make_learner()) == 0
+    assert _steps(job.out_dir) == []
+
+
+def test_a_metrics_row_cut_by_a_crash_does_not_stop_the_resume(job, caplog):
+    save_checkpoint(job.out_dir, 2, make_learner(), StubTokenizer(), buffer_entries=[])
+    _write_rows(job.out_dir, ['{"step": 1}', '{"step": 2}', '{"step": 3}', '{"step": 4, "rew'])  # died mid-append
+    with caplog.at_level(logging.WARNING, logger="qsgrpo.loop"):
+        assert resume_step(job, make_learner(), MemoryBuffer("resume", 2.05)) == 2
+    assert _steps(job.out_dir) == [1, 2] and "does not parse" in caplog.text
