@@ -123,11 +123,17 @@ def selection_path(job: JobConfig, data_dir: Path) -> Path:
     return data_dir / f"hard_{job.benchmark}_l2{d.l2_threshold}_pdms{d.pdms_threshold}_n{d.selection_samples}.jsonl"
 
 
+def evaluates(job: JobConfig, data_dir: Path | None) -> bool:
+    """Whether the job runs its greedy evaluations: `evaluate` is on and there is a held-out split,
+    which only the toy policy's data has (a `policy.model_path` job brings its hard split only)."""
+    return job.evaluate and data_dir is not None and job.eval_samples > 0
+
+
 def driver_needs_engine(job: JobConfig, data_dir: Path | None) -> bool:
     """Whether the job's own process needs an engine: it runs the rollouts (local backend), it
     evaluates, or it has hard samples to select. A Ray job's driver otherwise starts none (no
     KV cache to reserve, one vLLM start less per run and per resume)."""
-    if job.ray.backend == "local" or job.evaluate:
+    if job.ray.backend == "local" or evaluates(job, data_dir):
         return True
     return job.data.hard_split is None and data_dir is not None and not selection_path(job, data_dir).exists()
 
@@ -143,7 +149,7 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
     """Greedy metrics on the held-out split and on its hard subset (by the SFT policy's results)."""
     from policy.evaluate import evaluate_samples, summarize
 
-    if data_dir is None or job.eval_samples == 0:
+    if not evaluates(job, data_dir):
         return {}
     held_out = load_jsonl(data_dir / "test.jsonl")[: job.eval_samples]
     summary, records = evaluate_samples(engine, tokenizer, held_out, job.benchmark)
@@ -180,13 +186,13 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         rollouts.buffer.clear()  # a fresh job starts with B(xi) empty for every sample (Algorithm 1)
     # A resume keeps the Redis entries found so far, also one from before the first checkpoint.
     evaluations = {}
-    if job.evaluate and start == 0:
+    if evaluates(job, data_dir) and start == 0:
         evaluations["before"] = evaluate_sets(job, engine, tokenizer, data_dir, "before")
 
     callback = _with_progress(on_iteration, job, start) if progress else on_iteration
     result = train(job, rollouts, learner, hard, tokenizer, start=start, on_iteration=callback, should_stop=should_stop,
                    snapshot_buffer=snapshot)
-    if job.evaluate and result["state"] == "succeeded":
+    if evaluates(job, data_dir) and result["state"] == "succeeded":
         if job.ray.backend == "ray":  # the driver's engine evaluates; it needs the final weights too
             engine.load_weights(_fetch(learner.export_weights()), learner.version)
         evaluations["after"] = evaluate_sets(job, engine, tokenizer, data_dir, "after")
@@ -219,6 +225,9 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
     model_dir, data_dir, manifest = prepare_policy(job, progress)
     refuse_vlm(model_dir)
     warnings = budget_warnings(job, manifest)
+    if job.evaluate and data_dir is None:
+        warnings.append("evaluate is on, but a job on its own policy.model_path has no held-out split: "
+                        "it runs no evaluation")
     for warning in warnings:
         log.warning("job %s: %s", job.name, warning)
     tokenizer = load_tokenizer(model_dir)

@@ -25,6 +25,19 @@ def test_a_ray_driver_needs_an_engine_only_to_evaluate_or_to_select(tmp_path):
     assert not driver_needs_engine(job(**{"data.hard_split": str(tmp_path / "hard.jsonl")}), None)
 
 
+def test_evaluate_on_an_own_policy_starts_no_engine_and_evaluates_nothing(tmp_path):
+    """A `policy.model_path` job has no held-out split (data_dir None): its `evaluate` runs nothing,
+    so a Ray driver starts no engine for it (before, it started one and loaded the final weights
+    into it for an evaluation that returned {}). `prepare_job` logs a warning instead."""
+    from qsgrpo.run import evaluate_sets, evaluates
+
+    own = job(evaluate=True, **{"policy.model_path": str(tmp_path / "sft"), "data.hard_split": str(tmp_path / "h.jsonl")})
+    assert not evaluates(own, None) and not driver_needs_engine(own, None)
+    assert evaluate_sets(own, None, None, None, "before") == {}
+    assert not evaluates(job(evaluate=True, eval_samples=0), tmp_path)
+    assert evaluates(job(evaluate=True), tmp_path) and not evaluates(job(), tmp_path)
+
+
 def test_the_selection_path_is_the_one_hard_samples_reads(tmp_path):
     from driving.datasets import write_jsonl
     from driving.scenes import generate_samples
