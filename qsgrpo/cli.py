@@ -22,8 +22,28 @@ def _overrides(pairs: list[str]) -> dict:
         key, sep, value = pair.partition("=")
         if not sep or not key:
             raise SystemExit(f"--set expects key=value, got {pair!r}")
-        out[key.strip()] = yaml.safe_load(value)  # numbers, booleans and null parse as such
+        key = key.strip()
+        parsed = yaml.safe_load(value)  # numbers, booleans and null parse as such
+        # ... except into a text field, where `name=2024` or `out_dir=on` mean the text (null still unsets)
+        out[key] = value if parsed is not None and not isinstance(parsed, str) and _text_field(key) else parsed
     return out
+
+
+def _text_field(dotted: str) -> bool:
+    """Whether `dotted` names a `str` (or `str | None`) field of JobConfig."""
+    from pydantic import BaseModel
+
+    from qsgrpo.config import JobConfig
+
+    model = JobConfig
+    *sections, leaf = dotted.split(".")
+    for part in sections:
+        field = model.model_fields.get(part)
+        if field is None or not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
+            return False
+        model = field.annotation
+    field = model.model_fields.get(leaf)
+    return field is not None and field.annotation in (str, str | None)
 
 
 def _job(args):

@@ -106,7 +106,7 @@ class JobConfig(_Section):
     mode: Literal["qs_grpo", "grpo"] = Field("qs_grpo", description="QS-GRPO, or the plain GRPO baseline (SPEC 6).")
     benchmark: Benchmark = Field("navsim", description="Reward and hard-sample rule: NAVSIM-style (PDMS) or nuScenes-style.")
     reward: str | None = Field(None, description="Registered reward name; unset uses the benchmark's reward.")
-    seed: int = Field(42, ge=0, le=2**31 - 1, description="Seed of sampling, data order and initialisation.")
+    seed: int = Field(42, ge=0, le=2**31 - 1, description="Seed of sampling and data order (the toy policy's build has its own fixed seeds).")
     iterations: int = Field(10, ge=1, le=10_000, description="Policy-optimisation iterations (the toy default keeps the README job to a few minutes once the policy is built).")
     checkpoint_every: int = Field(5, ge=1, le=10_000, description="Checkpoint every N iterations (and at the end).")
     out_dir: str = Field("runs/toy-qs-grpo", description="Metrics, checkpoints and evaluations of this job.")

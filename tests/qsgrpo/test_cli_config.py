@@ -37,3 +37,12 @@ def test_a_good_file_with_overrides_prints_the_resolved_config(tmp_path):
     done = qsgrpo_config("--config", "job.yaml", "--set", "search.b=3", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert all(s in done.stdout for s in ('"k": 4', '"b": 3', '"mode": "grpo"'))
+
+
+def test_overrides_of_text_fields_keep_text_that_yaml_would_read_as_a_number_or_a_boolean(tmp_path):
+    done = qsgrpo_config("--set", "name=2024", "--set", "buffer.namespace=0042", "--set", "out_dir=on",
+                         "--set", "policy.model_path=null", "--set", "search.k=4", "--set", "evaluate=off", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr  # before: "config error at name: Input should be a valid string"
+    for text in ('"name": "2024"', '"namespace": "0042"', '"out_dir": "on"', '"model_path": null', '"k": 4',
+                 '"evaluate": false'):
+        assert text in done.stdout, text
