@@ -260,10 +260,17 @@ class Learner:
         }
 
     def load_state(self, state: dict) -> None:
-        """Restore what `state()` saved into this learner (same model architecture and settings)."""
+        """Restore what `state()` saved into this learner (same model architecture and settings, but
+        for `total_steps`: the saved step count continues on this learner's schedule, so a run
+        extended to more iterations keeps decaying to its new end instead of sitting at lr 0)."""
         self.policy.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
+        self.scheduler.load_state_dict(state["scheduler"])  # also overwrites the LRSchedule's fields
+        s = self.settings
+        schedule = LRSchedule(s.warmup_ratio, s.total_steps, s.schedule)
+        self.scheduler.lr_lambdas = [schedule]
+        for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
+            group["lr"] = base * schedule(self.scheduler.last_epoch)
         self.step = int(state["step"])
         self.version = int(state["version"])
         self.steps_skipped = int(state["steps_skipped"])

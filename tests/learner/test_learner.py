@@ -228,6 +228,24 @@ def test_state_round_trip_gives_identical_updates():
     assert b.optimizer.param_groups[0]["lr"] == pytest.approx(next_lr)
 
 
+def test_a_run_extended_on_resume_continues_on_the_longer_schedule():
+    """`qsgrpo train --set iterations=N --resume` with a larger N: the checkpoint's step count goes on
+    under the new total. Before, the restored scheduler kept the old total, so with a cosine
+    schedule every step past it ran at lr 0 (the extension trained nothing)."""
+    short = make_learner(lr=2e-3, warmup_ratio=0.0, total_steps=2, schedule="cosine")
+    run_iteration(short, groups_of(0))
+    run_iteration(short, groups_of(1))
+    assert short.optimizer.param_groups[0]["lr"] == pytest.approx(0.0)  # at the end of its 2 steps
+    longer = make_learner(lr=2e-3, warmup_ratio=0.0, total_steps=4, schedule="cosine")
+    longer.load_state(short.state())
+    expected = 2e-3 * 0.5 * (1 + math.cos(math.pi * 2 / 4))  # k = 2 of 4
+    assert longer.optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+    before = weights(longer.policy)
+    assert run_iteration(longer, groups_of(2))["lr"] == pytest.approx(expected)
+    assert not same(before, weights(longer.policy))
+    assert longer.optimizer.param_groups[0]["lr"] == pytest.approx(2e-3 * 0.5 * (1 + math.cos(math.pi * 3 / 4)))
+
+
 def test_version_bumps_and_stale_groups_are_refused():
     learner = make_learner(updates_per_iteration=3)
     metrics = run_iteration(learner, groups_of(0))
