@@ -164,11 +164,50 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
     return result
 
 
+# What a resume may change: how many iterations the run has in all (the learning-rate schedule then
+# runs to the new end, `Learner.load_state`), whether and on what it evaluates, and where its
+# processes and buffer live. Everything else would train differently after the resume than before.
+RESUMABLE_CHANGES = ("iterations", "evaluate", "eval_samples", "buffer.url", "ray.")
+
+
+def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
+    """A resume continues the run its `out_dir` holds, so it must be that run's config: the checkpoint
+    restores the optimiser's learning rate, weight decay and schedule from the old one while every other
+    setting would come from the new one, and config.json would then describe neither. ValueError naming
+    each changed field but `RESUMABLE_CHANGES`."""
+    if not saved_config.exists():
+        return
+    try:
+        before = JobConfig.model_validate_json(saved_config.read_text())
+    except ValueError as exc:
+        raise ValueError(f"cannot resume: {saved_config} is not a valid job config any more ({exc})") from None
+    old, new = _flat(before.model_dump(mode="json")), _flat(job.model_dump(mode="json"))
+    changed = sorted(k for k in old.keys() | new.keys()
+                     if old.get(k) != new.get(k) and not any(k == a or (a.endswith(".") and k.startswith(a))
+                                                             for a in RESUMABLE_CHANGES))
+    if changed:
+        raise ValueError("cannot resume with a changed config: " + ", ".join(
+            f"{k} was {old.get(k)!r}, now {new.get(k)!r}" for k in changed) + f" ({saved_config}; start a new run "
+            "in another out_dir to change them)")
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[prefix + key] = value
+    return flat
+
+
 def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable[[int, dict], None] | None = None,
                  should_stop: Callable[[], bool] | None = None, progress: bool = False) -> dict:
     started = time.time()
     out = Path(job.out_dir)
-    if not resume:
+    if resume:
+        refuse_changed_resume(job, out / "config.json")
+    else:
         shutil.rmtree(out / "checkpoints", ignore_errors=True)
         for stale in ("metrics.jsonl", "summary.json", "hard_test_ids.json"):
             (out / stale).unlink(missing_ok=True)

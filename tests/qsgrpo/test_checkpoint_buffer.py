@@ -120,3 +120,36 @@ def test_a_metrics_row_cut_by_a_crash_does_not_stop_the_resume(job, caplog):
     with caplog.at_level(logging.WARNING, logger="qsgrpo.loop"):
         assert resume_step(job, make_learner(), MemoryBuffer("resume", 2.05)) == 2
     assert _steps(job.out_dir) == [1, 2] and "does not parse" in caplog.text
+
+
+def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypatch):
+    """The checkpoint brings back the optimiser's lr, weight decay and schedule from the first run's
+    config while every other setting would come from the new one, and config.json would then be
+    overwritten with the new one. So a resume with another optim.lr (or search.k, ...) is refused
+    before anything is built; more iterations, evaluation and placement may change. The policy,
+    engine and loop are stand-ins (not under test)."""
+    import qsgrpo.run as run
+
+    class Rollouts:
+        buffer = None
+
+        def buffer_size(self):
+            return 0
+
+    built: list[int] = []
+
+    def prepare(job, progress=False):
+        built.append(job.iterations)
+        return run.JobPieces(None, None, None, None, [], Rollouts(), make_learner(), [])
+
+    monkeypatch.setattr(run, "prepare_job", prepare)
+    monkeypatch.setattr(run, "train", lambda *args, **kwargs: {"state": "succeeded"})
+    base = {"out_dir": str(tmp_path / "run"), "evaluate": False, "buffer.backend": "memory"}
+    run.run_training(load_config(overrides=base))
+    saved = (tmp_path / "run" / "config.json").read_text()
+    with pytest.raises(ValueError, match=r"optim\.lr was 5e-05, now 0\.001, search\.k was 6, now 4"):
+        run.run_training(load_config(overrides={**base, "optim.lr": 1e-3, "search.k": 4}), resume=True)
+    assert (tmp_path / "run" / "config.json").read_text() == saved and built == [10]  # refused before any work
+    run.run_training(load_config(overrides={**base, "iterations": 20, "evaluate": True, "ray.rollout_actors": 3}),
+                     resume=True)
+    assert built == [10, 20]
