@@ -114,9 +114,11 @@ def _command(value: Any, future_ego: np.ndarray) -> str:
         if value not in NAV_COMMANDS:
             raise SchemaError("command", f"expected one of {list(NAV_COMMANDS)}, got {value!r}")
         return value
-    hot = list(value)
-    if len(hot) < 3:
+    hot = _array([list(value)], "command", len(value))[0] if len(value) >= 3 else None
+    if hot is None:
         raise SchemaError("command", "expected a one-hot [left, straight, right, ...]")
+    if hot[:3].max() <= 0 or hot[3:].max(initial=0.0) > hot[:3].max():
+        return command_from_future(future_ego)  # NAVSIM's fourth entry: the log has no command ("unknown")
     return ("Turn Left", "Go Straight", "Turn Right")[int(np.argmax(hot[:3]))]
 
 

@@ -33,7 +33,11 @@ class SchemaError(ValueError):
 def _finite(x: Any, where: str) -> float:
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         raise SchemaError(where, f"expected a number, got {type(x).__name__}")
-    if not math.isfinite(x):
+    try:
+        finite = math.isfinite(x)
+    except OverflowError:  # a JSON integer beyond any float, e.g. 10**400
+        finite = False
+    if not finite:
         raise SchemaError(where, "expected a finite number")
     return float(x)
 

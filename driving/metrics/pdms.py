@@ -89,12 +89,14 @@ def _ego(states: SimulatedStates) -> _Ego:
     return _Ego(states, cx, cy, c, s, box_corners(cx, cy, states.heading, EGO_LENGTH, EGO_WIDTH))
 
 
-def _overlaps(ex, ey, ec, es, t_idx, arrays: SceneArrays) -> np.ndarray:
+def _overlaps(ex, ey, ec, es, t_idx, arrays: SceneArrays, active_only: bool = True) -> np.ndarray:
     """Ego boxes (shape S) against every agent at state indices t_idx (shape S) -> bool (A, *S);
-    a bounding-circle prefilter keeps the separating-axis test to nearby pairs."""
+    a bounding-circle prefilter keeps the separating-axis test to nearby pairs. `active_only`: an
+    agent counts only where it is active (a stop line while its light is red)."""
     ax, ay = arrays.x[:, t_idx], arrays.y[:, t_idx]
     near = (ax - ex) ** 2 + (ay - ey) ** 2 <= (EGO_RADIUS + arrays.radius.reshape((-1,) + (1,) * ex.ndim)) ** 2
-    near &= arrays.active[:, t_idx]
+    if active_only:
+        near &= arrays.active[:, t_idx]
     hit = np.zeros(near.shape, dtype=bool)
     idx = np.nonzero(near)
     if idx[0].size:
@@ -141,7 +143,10 @@ def _at_fault(ego: _Ego, k: int, a: int, arrays: SceneArrays, offroad: np.ndarra
 def _no_collision(ego: _Ego, arrays: SceneArrays, offroad: np.ndarray) -> tuple[float, str | None, tuple[str, ...]]:
     steps = np.arange(NUM_STATES)
     hit = _overlaps(ego.cx, ego.cy, ego.cos, ego.sin, steps, arrays)
-    hit[arrays.is_stop_line & hit[:, 0]] = False  # already on the stop line at t = 0
+    # Already on the stop line at t = 0, whatever its light shows then: a light that turns red
+    # while the ego clears the line is not a red light run.
+    start = _overlaps(ego.cx[:1], ego.cy[:1], ego.cos[:1], ego.sin[:1], steps[:1], arrays, active_only=False)[:, 0]
+    hit[arrays.is_stop_line & start] = False
     nc, culprit = 1.0, None
     touched = np.flatnonzero(hit.any(axis=1))
     for a in touched:

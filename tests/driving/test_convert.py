@@ -85,6 +85,9 @@ def test_commands_one_hot_and_from_the_future(samples):
     converter = GlobalRecordConverter()
     assert converter.convert(_record(s, command=[0, 0, 1, 0])).input.nav_command == "Turn Right"
     assert converter.convert(_record(s, command=[1, 0, 0, 0])).input.nav_command == "Turn Left"
+    for unknown in ([0, 0, 0, 1], [0, 0, 0, 0]):  # NAVSIM's fourth entry: no command in the log (was "Turn Left")
+        got = converter.convert(_record(s, command=unknown)).input.nav_command
+        assert got == command_from_future(np.asarray(s.expert)), unknown
     t = np.arange(1, 9) * 0.5
     straight = np.stack([5 * t, np.zeros(8), np.zeros(8)], axis=-1)
     left = np.stack([5 * t, 2.6 * (5 * t / 20) ** 2, np.zeros(8)], axis=-1)  # y(x = 20 m) = 2.6 m

@@ -43,6 +43,17 @@ def test_iter_streams_and_reports_the_bad_line_and_field(tmp_path, samples):
     assert err.value.field == "input.nav_command" and f"{path}:3" in str(err.value)
 
 
+def test_an_integer_beyond_any_float_is_a_schema_error_naming_the_field(tmp_path, samples):
+    path = tmp_path / "huge.jsonl"
+    write_jsonl(path, samples[:1])
+    record = json.loads(path.read_text())
+    record["scene"]["reference_progress"] = 10**400  # valid JSON; float() of it overflows
+    path.write_text(json.dumps(record) + "\n")
+    with pytest.raises(SchemaError) as err:  # was OverflowError: int too large to convert to float
+        load_jsonl(path)
+    assert err.value.field == "scene.reference_progress" and f"{path}:1" in str(err.value)
+
+
 def test_invalid_json_names_the_line(tmp_path, samples):
     path = tmp_path / "broken.jsonl"
     write_jsonl(path, samples[:1])

@@ -126,6 +126,13 @@ def test_stop_line_under_the_ego_at_start_is_ignored():
     assert r.nc == 1.0
     ahead = pdm_score(straight_poses(5.0), road_scene(lights=[light(10.0, ["red"] * 11)], v0=5.0))
     assert ahead.nc == 0.5  # the same light, 8 m further ahead, is crossed
+    # on the line at t = 0 while yellow or green, creeping over it as it turns red: the same (before, NC 0.5,
+    # harder on the ego than a line already red under it)
+    for states in (["yellow"] * 2 + ["red"] * 9, ["green", "yellow"] + ["red"] * 9):
+        creeping = pdm_score(straight_poses(1.0), road_scene(lights=[light(2.0, states)], v0=1.0))
+        assert creeping.nc == 1.0 and creeping.collided_with is None, states
+    crossed = pdm_score(straight_poses(5.0), road_scene(lights=[light(10.0, ["green"] * 2 + ["red"] * 9)], v0=5.0))
+    assert crossed.nc == 0.5  # a line ahead at t = 0 that is red when reached still counts
 
 
 def test_invalid_poses_score_zero_without_raising():
