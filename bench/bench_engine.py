@@ -2,7 +2,8 @@
 
 One in-process `VLLMEngine` over the toy SFT policy (`--preset default`, reused from JobConfig's
 `policy.cache_dir` or built there; `--model DIR` for any other HF-layout policy), configured as a
-job configures it (qsgrpo.local.engine_config), and measured side by side in one run:
+job configures it (qsgrpo.local.engine_config; but `max_num_seqs` at least `--prefixes` x `--n`, so
+the random-prefix call runs as one batch), and measured side by side in one run:
 
   - "random prefixes" (the original measurement): `--prefixes` random-token prefixes of
     `--prefix-len` x `--n` continuations in one `sample()` call, temperature 1, up to `--max-tokens`
