@@ -6,8 +6,15 @@ in the actor's process; the push ends when every actor has acknowledged. The act
 plain `Receiver`s that only receive the state dict (no vLLM), so this is transport, not loading.
 
     push bandwidth  = N * state-dict bytes / (put + all N receive calls)
-    copy bandwidth  = state-dict bytes / (one `{k: v.clone()}` of the same state dict)
+    copy bandwidth  = state-dict bytes / (one copy of the same state dict into memory already
+                      allocated and touched: `dst[k].copy_(v)`, after one untimed pass)
     ratio           = push / copy          (issue 6 target: >= 0.5 on one node)
+
+The copy is into warm memory because that is the fastest plain copy: a fresh `{k: v.clone()}`
+also pays the kernel for every new page it touches (measured on the AMD EPYC host: 1.1-1.4 GB/s for
+clones against 6.4-7.6 GB/s into warm memory), which made an earlier record's baseline slow and its
+push/copy ratios flattering. The clone's time is kept in the JSON (`clone_s`) for comparison. "N x
+bytes" counts the bytes each of N actors can read, which on one node are one shared copy.
 
 Two state dicts: the toy policy's (`--preset`, as the learner exports it) and a synthetic one of
 `--synthetic-mb` MB (fp32 tensors of 2048 x 1024). Three wire formats:
@@ -18,8 +25,10 @@ Two state dicts: the toy policy's (`--preset`, as the learner exports it) and a 
     object store; each receiver wraps them with `services.wire.from_wire` (torch views, no copy),
     as `RolloutActor.load_weights` does before the engine copies them into its parameters.
   - "wire+copy": as "wire", and each receiver also copies every tensor into memory of its own,
-    the one copy an engine's weight load makes: the bound for a receiver that must own the bytes.
-Each (size, format, N) point is the median of `--repeats` pushes; copies are timed in the same run.
+    the one copy an engine's weight load makes (into its existing parameters: buffers the receiver
+    keeps from push to push): the bound for a receiver that must own the bytes.
+Each (size, format, N) point is the median of `--repeats` pushes after one untimed push (which
+also gives each receiver its buffers); copies are timed in the same run.
 The Ray object store is capped at `--store-mb` (this machine is small).
 
 Prints a table and writes JSON (default bench/results/weight_push.json, shape in bench/common.py).
@@ -74,6 +83,21 @@ def on_wire(state_dict: dict, fmt: str):
 
 
 def copy_seconds(state_dict: dict, repeats: int) -> list[float]:
+    """Seconds of each of `repeats` copies into one destination allocated and touched beforehand."""
+    import torch
+
+    target = {k: torch.empty_like(v) for k, v in state_dict.items()}
+    copy_into(target, state_dict)  # untimed: the kernel maps the destination's pages here
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        copy_into(target, state_dict)
+        times.append(time.perf_counter() - started)
+    return times
+
+
+def clone_seconds(state_dict: dict, repeats: int) -> list[float]:
+    """Seconds of each of `repeats` fresh `{k: v.clone()}` (allocation and first touch included)."""
     times = []
     for _ in range(repeats):
         started = time.perf_counter()
@@ -83,6 +107,11 @@ def copy_seconds(state_dict: dict, repeats: int) -> list[float]:
     return times
 
 
+def copy_into(target: dict, source: dict) -> None:
+    for name, tensor in source.items():
+        target[name].copy_(tensor)
+
+
 def make_receiver():
     import ray
 
@@ -90,12 +119,21 @@ def make_receiver():
     class Receiver:
         """Receives a state dict (Ray resolves the ObjectRef argument) and reports its byte count."""
 
+        def __init__(self):
+            self.owned: dict | None = None  # what an engine's parameters are: memory kept between loads
+
         def receive(self, payload, version: int, materialize: bool = False) -> tuple[int, int]:
+            import torch
+
             from services.wire import from_wire
 
             state_dict = from_wire(payload)
             if materialize:
-                state_dict = {k: v.clone() for k, v in state_dict.items()}
+                if self.owned is None or self.owned.keys() != state_dict.keys():
+                    self.owned = {k: torch.empty_like(v) for k, v in state_dict.items()}
+                for name, tensor in state_dict.items():
+                    self.owned[name].copy_(tensor)
+                state_dict = self.owned
             return version, state_bytes(state_dict)
 
         def ready(self) -> bool:
@@ -109,6 +147,9 @@ def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materializ
     import ray
 
     totals, puts = [], []
+    warm = ray.put(payload)
+    ray.get([r.receive.remote(warm, -1, materialize) for r in receivers])  # untimed warm-up
+    del warm
     for version in range(repeats):
         started = time.perf_counter()
         ref = ray.put(payload)
@@ -124,7 +165,7 @@ def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materializ
 
 def measure(name: str, state_dict: dict, actor_counts, repeats: int) -> list[dict]:
     nbytes = state_bytes(state_dict)
-    copy_s = copy_seconds(state_dict, repeats)
+    copy_s, clone_s = copy_seconds(state_dict, repeats), clone_seconds(state_dict, repeats)
     rows = []
     receivers_all = [make_receiver().remote() for _ in range(max(actor_counts))]
     import ray
@@ -136,6 +177,7 @@ def measure(name: str, state_dict: dict, actor_counts, repeats: int) -> list[dic
             push = push_seconds(receivers_all[:n], payload, nbytes, repeats, materialize=fmt == "wire+copy")
             rows.append({"state_dict": name, "bytes": nbytes, "tensors": len(state_dict), "format": fmt, "actors": n,
                          **push, "copy_s": statistics.median(copy_s), "copy_runs_s": copy_s,
+                         "clone_s": statistics.median(clone_s),
                          **bandwidths(nbytes, n, push["push_s"], statistics.median(copy_s))})
         del payload
     for r in receivers_all:
