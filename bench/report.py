@@ -209,7 +209,7 @@ def render_benches(results_dir: Path) -> str:
             continue
         m = payload["machine"]
         command = " ".join(["python", *payload["command"][1:]])
-        lines.append(f"| `{command}` | {payload['started_at']} | {m['load_avg_start'][0]:.1f} -> "
+        lines.append(f"| `{command}` | {payload['started_at']}{cpu_label(m)} | {m['load_avg_start'][0]:.1f} -> "
                      f"{m['load_avg_end'][0]:.1f} | {key(payload['results'])} |")
         targets += [(name, t) for t in payload["targets"] if not name.startswith("engine_threads")]
     lines += ["", "| bench | target | measured | needed | met |", "|---|---|---|---|---|"]

@@ -355,6 +355,8 @@ def test_render_benches_shows_scoring_and_both_push_state_dicts(tmp_path):
     assert "1 core: 1234 PDMS-scored trajectories/s, 988 navsim rewards/s, 30000 nuScenes rewards/s" in text
     assert ("synthetic 500 MB, 500.0 MB: wire x2: 3.00 GB/s (copy 2.00 GB/s)<br>"
             "toy policy (default), 4.5 MB: wire x2: 1.00 GB/s (copy 2.00 GB/s)") in text
+    machine = json.loads((tmp_path / "scoring.json").read_text())["machine"]
+    assert machine["cpu"] and f"{cpu_label(machine)} |" in text  # which CPU each row ran on
 
 
 def test_scoring_report_and_hard_rule_text():
