@@ -152,6 +152,8 @@ def test_every_free_form_string_field_is_confined_or_refused(live):
         for loc in PATH_FIELDS:
             for value in ("/etc/passwd", "../../../../etc", "/proc/self/environ"):
                 body = {loc[0]: value} if len(loc) == 1 else {loc[0]: {loc[1]: value}}
+                if loc == ("policy", "model_path"):  # an own policy names its hard split (JobConfig)
+                    body["data"] = {"hard_split": "hard.jsonl"}
                 reply = client.post("/jobs", json=body)
                 assert reply.status_code == 422 and reply.json()["detail"][0]["loc"] == ["body", *loc], reply.text
         for body in ({"reward": "os:system"}, {"reward": "driving.rewards:navsim_reward"},
