@@ -30,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from services.launcher import subprocess_env
+
 RESERVED_PORTS = frozenset({6379, 8000, 8265, 10001})
 # The README's toy job: tiny policy, two iterations, small search budget, no evaluation. Its
 # max_tokens covers the tiny policy's longest SFT response (256 tokens; tests/services/test_deploy_files.py),
@@ -214,8 +216,7 @@ def start_all(args: argparse.Namespace) -> tuple[list[Child], dict[str, str]]:
               "ray": os.environ.get("RAY_AUTH_TOKEN") or secrets.token_hex(16),
               "redis": secrets.token_hex(16)}
     # Never the API token: Ray's job supervisor gives its own environment to every driver and actor.
-    ray_env = {**{k: v for k, v in os.environ.items() if k != "QSGRPO_API_TOKEN"},
-               "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secret["ray"]}
+    ray_env = subprocess_env({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secret["ray"]})
     ray_env.setdefault("RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S", "5")
     children: list[Child] = []
     try:
