@@ -131,8 +131,7 @@ def make_receiver():
             if materialize:
                 if self.owned is None or self.owned.keys() != state_dict.keys():
                     self.owned = {k: torch.empty_like(v) for k, v in state_dict.items()}
-                for name, tensor in state_dict.items():
-                    self.owned[name].copy_(tensor)
+                copy_into(self.owned, state_dict)
                 state_dict = self.owned
             return version, state_bytes(state_dict)
 
