@@ -24,7 +24,9 @@ optimiser step the update takes (`optim.updates_per_iteration`, 1 by default), s
 the same passes; `--repeats` alternating rounds, medians. Tokens = padded prompt+response
 positions the model processes per pass; rates count the trained tokens, per pass times passes.
 Reported: learner tokens/s (update only, and ref+update) as ratios to the bare forward+backward
-(target >= 0.7).
+(target >= 0.7). The learner runs each group's prompt once (learner.model.group_logprobs), the bare
+pass runs the padded rows, so a ratio above 1 is that saving; a third, informative side, the same
+bare pass with the prompt run once (`bare_prompt_once`), gives the learner's own overhead.
 
 Prints tables and writes JSON (default bench/results/learner.json, shape in bench/common.py).
 Usage: python bench/bench_learner.py [--preset default] [--iterations 3] [--set key=value ...]
@@ -65,6 +67,12 @@ def padded_tokens(groups) -> int:
     return sum(len(g.responses) * (len(g.prompt_ids) + max(len(r) for r in g.responses)) for g in groups)
 
 
+def prompt_once_tokens(groups) -> int:
+    """Positions the learner's pass processes (learner.model.group_logprobs): per group the prompt
+    once, then G x longest response."""
+    return sum(len(g.prompt_ids) + len(g.responses) * max(len(r) for r in g.responses) for g in groups)
+
+
 def bare_forward_backward(model, groups, pad_id: int) -> None:
     """Next-token cross-entropy over the same right-padded batches as the learner, then backward; no step."""
     import torch.nn.functional as F
@@ -78,6 +86,18 @@ def bare_forward_backward(model, groups, pad_id: int) -> None:
         targets = batch.input_ids[:, 1:].masked_fill(batch.attention_mask[:, 1:] == 0, -100)
         loss = F.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(), targets.reshape(-1))
         (loss / len(groups)).backward()
+    model.zero_grad(set_to_none=True)
+
+
+def bare_prompt_once(model, groups, pad_id: int) -> None:
+    """The same cross-entropy and backward as `bare_forward_backward`, each group's prompt run once
+    as the learner runs it (learner.model.group_logprobs): the learner's own overhead, for reading."""
+    from learner.model import collate_group, group_logprobs
+
+    model.zero_grad(set_to_none=True)
+    for g in groups:
+        values, mask = group_logprobs(model, collate_group(g.prompt_ids, g.responses, pad_id))
+        (-(values * mask).sum() / mask.sum() / len(groups)).backward()
     model.zero_grad(set_to_none=True)
 
 
@@ -138,7 +158,7 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
     groups = [replace(g, version=None) for g in groups]
     learner = build_learner(job, model_dir)
     bare_model = load_policy(model_dir).train(False)
-    logp_s, update_s, bare_s = [], [], []
+    logp_s, update_s, bare_s, once_s = [], [], [], []
     for _ in range(repeats):
         started = time.perf_counter()
         ref = learner.ref_logprobs(groups)
@@ -150,11 +170,20 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
         for _ in range(job.optim.updates_per_iteration):  # as many passes as the update's steps
             bare_forward_backward(bare_model, groups, pad_id)
         bare_s.append(time.perf_counter() - started)
+        started = time.perf_counter()
+        for _ in range(job.optim.updates_per_iteration):
+            bare_prompt_once(bare_model, groups, pad_id)
+        once_s.append(time.perf_counter() - started)
     tokens = padded_tokens(groups)
-    return {"tokens_per_pass": tokens, "groups": len(groups), "responses": sum(len(g.responses) for g in groups),
-            **throughputs(tokens, statistics.median(logp_s), statistics.median(update_s), statistics.median(bare_s),
+    update, once = statistics.median(update_s), statistics.median(once_s)
+    return {"tokens_per_pass": tokens, "prompt_once_positions_per_pass": prompt_once_tokens(groups),
+            "groups": len(groups), "responses": sum(len(g.responses) for g in groups),
+            **throughputs(tokens, statistics.median(logp_s), update, statistics.median(bare_s),
                           passes=job.optim.updates_per_iteration),
-            "logprob_runs_s": logp_s, "update_runs_s": update_s, "bare_runs_s": bare_s}
+            "bare_prompt_once_s": once,
+            "bare_prompt_once_tokens_per_s": ratio(tokens * job.optim.updates_per_iteration, once),
+            "update_over_bare_prompt_once": ratio(once, update),
+            "logprob_runs_s": logp_s, "update_runs_s": update_s, "bare_runs_s": bare_s, "bare_prompt_once_runs_s": once_s}
 
 
 def throughputs(tokens: int, logprobs_s: float, update_s: float, bare_s: float, passes: int = 1) -> dict:
@@ -228,8 +257,14 @@ def report(payload: dict) -> str:
              ["learner update (fwd+bwd+clip+AdamW)", s["update_s"], s["update_tokens_per_s"], s["update_over_bare"]],
              ["learner ref log-probs + update", s["logprobs_s"] + s["update_s"], s["learner_tokens_per_s"],
               s["learner_over_bare"]]]
+    if "bare_prompt_once_s" in s:
+        rows2.insert(1, ["bare forward+backward, prompt once per group", s["bare_prompt_once_s"],
+                         s["bare_prompt_once_tokens_per_s"], ratio(s["bare_s"], s["bare_prompt_once_s"])])
     text += "\n\n" + format_table(["same batch", "seconds", "tokens/s", "ratio to bare"], rows2)
     text += f"\n{s['groups']} groups, {s['responses']} responses, {s['tokens_per_pass']} padded tokens per pass"
+    if "bare_prompt_once_s" in s:
+        text += (f"; the learner's passes run each group's prompt once: {s['prompt_once_positions_per_pass']} "
+                 f"positions per pass; update / bare prompt-once {s['update_over_bare_prompt_once']:.3f}")
     return text + "\n\n" + targets_table(payload["targets"]) + "\n" + machine_line(payload["machine"])
 
 

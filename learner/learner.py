@@ -39,7 +39,8 @@ from typing import Literal, Sequence
 import torch
 
 from learner.algos import group_advantages, merge_stats, policy_loss
-from learner.model import Batch, collate, collate_vlm, continuation_logprobs, state_dict_for_engine
+from learner.model import (Batch, GroupBatch, collate_group, collate_vlm, continuation_logprobs, group_logprobs,
+                           state_dict_for_engine)
 
 
 class StaleGroupError(ValueError):
@@ -130,18 +131,26 @@ class Learner:
         self.version = version  # policy version: +1 per update() call
         self.steps_skipped = 0  # non-finite steps skipped over the learner's life
 
-    def _batch(self, group: TrainGroup) -> Batch:
-        prefixes = [group.prompt_ids] * len(group.responses)
+    def _batch(self, group: TrainGroup) -> Batch | GroupBatch:
+        """A text group as one prompt and its responses (`group_logprobs` runs the prompt once); a
+        VLM group as padded prompt+response rows with its frames (`collate_vlm`)."""
         if self.processor is not None:
+            prefixes = [group.prompt_ids] * len(group.responses)
             frames = [list(group.images)] * len(group.responses)
             return collate_vlm(self.processor, prefixes, group.responses, frames, self.pad_id).to(self.device)
         if group.images:
             raise ValueError("a group carries frames but the policy is text-only (no processor)")
-        return collate(prefixes, group.responses, self.pad_id).to(self.device)
+        return collate_group(group.prompt_ids, group.responses, self.pad_id).to(self.device)
+
+    @staticmethod
+    def _logprobs(model: torch.nn.Module, batch: Batch | GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        if isinstance(batch, GroupBatch):
+            return group_logprobs(model, batch)
+        return continuation_logprobs(model, batch)
 
     @torch.no_grad()
     def _teacher_forced(self, model: torch.nn.Module, groups: Sequence[TrainGroup]) -> list[torch.Tensor]:
-        return [continuation_logprobs(model, self._batch(g))[0] for g in groups]
+        return [self._logprobs(model, self._batch(g))[0] for g in groups]
 
     def old_logprobs(self, groups: Sequence[TrainGroup]) -> list[torch.Tensor]:
         """Per group (G, T) token log-probs under the current policy (pi_old before update)."""
@@ -185,7 +194,7 @@ class Learner:
         losses, stats = [], []
         for item in prepared:
             batch, old, ref, adv = item
-            logp, mask = continuation_logprobs(self.policy, batch)
+            logp, mask = self._logprobs(self.policy, batch)
             captured = old is None
             if captured:  # no optimiser step yet: this forward pass runs under pi_old
                 old = logp.detach()

@@ -9,6 +9,8 @@ Contracts:
   Right padding keeps HF's default position ids (0..L-1) correct for every row.
 - `continuation_logprobs` gives the `(B, T)` log-probs aligned with the continuation tokens, the same
   quantity the rollout engine reports per generated token (SPEC 0: raw, temperature 1).
+  `group_logprobs` gives them, up to float rounding, for a group (`collate_group`: one prefix, B
+  continuations), running the prefix once; the learner uses it for text policies.
 - Weights move in the standard HF layout with safetensors; `state_dict_for_engine` gives HF parameter
   names, which vLLM's checkpoint loaders (Llama, Qwen2-VL) accept; it must be complete (vLLM's in-place
   reload rebuilds each layer from the names it receives).
@@ -90,8 +92,17 @@ def token_logprobs(model: torch.nn.Module, input_ids: torch.Tensor, attention_ma
     body, head = model.base_model, model.get_output_embeddings()
     hidden = body(input_ids=input_ids, attention_mask=attention_mask, **model_inputs).last_hidden_state
     batch, length = input_ids.shape
-    flat_hidden = hidden[:, :-1].reshape(-1, hidden.shape[-1])
-    flat_targets = input_ids[:, 1:].reshape(-1)
+    shifted = _target_logprobs(head, hidden[:, :-1], input_ids[:, 1:], chunk_size)
+    out = F.pad(shifted, (1, 0))
+    return out * attention_mask.to(out.dtype)
+
+
+def _target_logprobs(head: torch.nn.Module, hidden: torch.Tensor, targets: torch.Tensor,
+                     chunk_size: int) -> torch.Tensor:
+    """hidden: (B, L, H), targets: (B, L). (B, L) fp32 log p(target), `chunk_size` positions at a
+    time (each chunk checkpointed when grad is on)."""
+    flat_hidden = hidden.reshape(-1, hidden.shape[-1])
+    flat_targets = targets.reshape(-1)
     pieces = []
     for start in range(0, flat_targets.numel(), chunk_size):
         h, t = flat_hidden[start: start + chunk_size], flat_targets[start: start + chunk_size]
@@ -99,9 +110,7 @@ def token_logprobs(model: torch.nn.Module, input_ids: torch.Tensor, attention_ma
             pieces.append(checkpoint(_chunk_logprobs, head, h, t, use_reentrant=False))
         else:
             pieces.append(_chunk_logprobs(head, h, t))
-    shifted = torch.cat(pieces).reshape(batch, length - 1) if pieces else hidden.new_zeros(batch, 0).float()
-    out = F.pad(shifted, (1, 0))
-    return out * attention_mask.to(out.dtype)
+    return torch.cat(pieces).reshape(targets.shape) if pieces else hidden.new_zeros(targets.shape).float()
 
 
 def continuation_logprobs(model: torch.nn.Module, batch: Batch,
@@ -109,6 +118,58 @@ def continuation_logprobs(model: torch.nn.Module, batch: Batch,
     """Per continuation token log-probs, left-aligned. Returns (values (B, T), mask (B, T) bool)."""
     full = token_logprobs(model, batch.input_ids, batch.attention_mask, chunk_size, **batch.model_inputs)
     return gather_continuations(full, batch)
+
+
+@dataclass
+class GroupBatch:
+    """B continuations of ONE prefix (a GRPO group): the prefix once, the continuations right-padded."""
+
+    prefix_ids: torch.Tensor  # (1, P) long
+    input_ids: torch.Tensor  # (B, T) long, the continuations, `pad_id` after each
+    mask: torch.Tensor  # (B, T) bool, True on continuation tokens
+
+    def to(self, device: torch.device | str) -> "GroupBatch":
+        return GroupBatch(self.prefix_ids.to(device), self.input_ids.to(device), self.mask.to(device))
+
+
+def collate_group(prefix: Sequence[int], continuations: Sequence[Sequence[int]], pad_id: int) -> GroupBatch:
+    """A `GroupBatch` (CPU tensors); every continuation needs at least one token."""
+    if not prefix:
+        raise ValueError("the prefix needs at least one token (the first continuation token is conditioned on it)")
+    if not continuations or any(len(c) == 0 for c in continuations):
+        raise ValueError("a group needs continuations of at least one token each")
+    width = max(len(c) for c in continuations)
+    input_ids = torch.full((len(continuations), width), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(continuations), width), dtype=torch.bool)
+    for b, c in enumerate(continuations):
+        input_ids[b, : len(c)] = torch.tensor(list(c), dtype=torch.long)
+        mask[b, : len(c)] = True
+    return GroupBatch(torch.tensor([list(prefix)], dtype=torch.long), input_ids, mask)
+
+
+def group_logprobs(model: torch.nn.Module, batch: GroupBatch,
+                   chunk_size: int = LOGPROB_CHUNK) -> tuple[torch.Tensor, torch.Tensor]:
+    """`continuation_logprobs` of a group, running its prefix once. Returns (values (B, T), mask).
+
+    The prefix runs at batch size 1 with the KV cache on; the cache is repeated for the B
+    continuations, which run right-padded at positions P.. (where `collate` puts them), so the model
+    processes P + B*T positions instead of B*(P + T). With grad on, the prefix's gradient is the sum
+    over the continuations, as in the padded batch. The values equal `continuation_logprobs` of
+    `collate([prefix] * B, continuations)` up to float rounding (another batch shape); one model and
+    one batch give the same bits with grad on or off. Text models only (a VLM's prefix holds frames).
+    """
+    body, head = model.base_model, model.get_output_embeddings()
+    size = batch.input_ids.shape[0]
+    prefix = body(input_ids=batch.prefix_ids, use_cache=True)
+    cache = prefix.past_key_values
+    cache.batch_repeat_interleave(size)
+    attention_mask = torch.cat([batch.mask.new_ones((size, batch.prefix_ids.shape[1])), batch.mask], dim=1).long()
+    hidden = body(input_ids=batch.input_ids, attention_mask=attention_mask, past_key_values=cache,
+                  use_cache=True).last_hidden_state
+    # continuation token 0 is predicted at the prefix's last position, token t at continuation position t-1
+    predicting = torch.cat([prefix.last_hidden_state[:, -1:].expand(size, -1, -1), hidden[:, :-1]], dim=1)
+    values = _target_logprobs(head, predicting, batch.input_ids, chunk_size)
+    return values * batch.mask.to(values.dtype), batch.mask
 
 
 def gather_continuations(full: torch.Tensor, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:

@@ -199,6 +199,7 @@ def test_padded_tokens_and_throughput_ratios():
 
     groups = [TrainGroup([1, 2, 3], [[4], [5, 6]], [0.0, 1.0]), TrainGroup([1], [[2, 3, 4]], [1.0])]
     assert bench_learner.padded_tokens(groups) == 2 * (3 + 2) + 1 * (1 + 3)
+    assert bench_learner.prompt_once_tokens(groups) == (3 + 2 * 2) + (1 + 1 * 3)  # the learner's passes
     t = bench_learner.throughputs(tokens=1000, logprobs_s=0.5, update_s=1.0, bare_s=0.8)
     assert t["update_over_bare"] == pytest.approx(0.8) and t["learner_over_bare"] == pytest.approx(0.8 / 1.5)
     assert t["bare_tokens_per_s"] == pytest.approx(1250.0)

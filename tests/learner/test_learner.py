@@ -9,7 +9,7 @@ from transformers import LlamaConfig, LlamaForCausalLM
 
 from learner.algos import batch_loss, group_advantages
 from learner.learner import Learner, LearnerSettings, LRSchedule, StaleGroupError, TrainGroup
-from learner.model import collate, continuation_logprobs
+from learner.model import collate, collate_group, continuation_logprobs, group_logprobs
 
 PAD = 0
 
@@ -92,7 +92,7 @@ def test_update_matches_a_hand_written_step():
     opt = torch.optim.AdamW(twin.parameters(), lr=3e-3, weight_decay=0.01)
     parts = []
     for g, o, r in zip(groups, old, ref):
-        logp, mask = continuation_logprobs(twin, collate([g.prompt_ids] * len(g.responses), g.responses, PAD))
+        logp, mask = group_logprobs(twin, collate_group(g.prompt_ids, g.responses, PAD))
         parts.append((logp, o, r, group_advantages(torch.tensor(g.rewards)), mask))
     loss, stats = batch_loss(parts, clip_eps=0.2, beta=0.001)
     loss.backward()
@@ -156,6 +156,28 @@ def test_reference_never_changes():
     assert not same(weights(learner.policy), pol_before)
     assert not learner.reference.training
     assert all(not p.requires_grad for p in learner.reference.parameters())
+
+
+def test_every_pass_runs_each_groups_prompt_once():
+    """Reference, old and update passes feed the model P + G*T positions per group (learner.model.
+    group_logprobs), not G*(P + T); at the reference, reference and old log-probs are the same bits."""
+    learner = make_learner()
+    groups = groups_of()
+    expected = sum(len(g.prompt_ids) + len(g.responses) * max(map(len, g.responses)) for g in groups)
+    seen = {"reference": [], "policy": []}
+    hooks = [getattr(learner, name).get_input_embeddings().register_forward_hook(
+        lambda _m, args, _o, name=name: seen[name].append(args[0].numel())) for name in seen]
+    try:
+        ref = learner.ref_logprobs(groups)
+        old = learner.old_logprobs(groups)
+        assert sum(seen["reference"]) == sum(seen["policy"]) == expected
+        seen["policy"].clear()
+        learner.update(groups, None, ref)
+        assert sum(seen["policy"]) == expected
+    finally:
+        for hook in hooks:
+            hook.remove()
+    assert all(torch.equal(r, o) for r, o in zip(ref, old))
 
 
 def test_nan_guard_skips_poisoned_loss():

@@ -7,8 +7,8 @@ import pytest
 import torch
 from transformers import LlamaConfig, LlamaForCausalLM
 
-from learner.model import (collate, continuation_logprobs, load_policy, save_policy, state_dict_for_engine,
-                           token_logprobs)
+from learner.model import (collate, collate_group, continuation_logprobs, group_logprobs, load_policy, save_policy,
+                           state_dict_for_engine, token_logprobs)
 
 PAD = 0
 
@@ -101,6 +101,69 @@ def test_chunked_checkpointed_gradients_equal_full_logits_gradients(model, rows)
     reference = torch.autograd.grad(loss, params)
     for g, r in zip(chunked, reference):
         torch.testing.assert_close(g, r, atol=1e-5, rtol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def group():
+    """One prompt and continuations of different lengths (a GRPO group)."""
+    rng = random.Random(5)
+    prefix = [rng.randrange(1, 97) for _ in range(11)]
+    return prefix, [[rng.randrange(1, 97) for _ in range(n)] for n in (4, 1, 7, 3)]
+
+
+@pytest.mark.parametrize("chunk_size", [2, 1024])
+def test_group_logprobs_match_unpadded_rows_and_the_padded_batch(model, group, chunk_size):
+    prefix, continuations = group
+    with torch.no_grad():
+        values, mask = group_logprobs(model, collate_group(prefix, continuations, PAD), chunk_size=chunk_size)
+        padded, padded_mask = continuation_logprobs(model, collate([prefix] * 4, continuations, PAD))
+    assert values.dtype == torch.float32 and values.shape == mask.shape == (4, 7)
+    assert torch.equal(mask, padded_mask)
+    torch.testing.assert_close(values, padded, atol=1e-5, rtol=0)
+    for b, c in enumerate(continuations):
+        assert values[b, : len(c)].tolist() == pytest.approx(reference_row_logprobs(model, prefix + c)[len(prefix):],
+                                                             abs=1e-5)
+        assert values[b, len(c):].abs().sum().item() == 0.0
+
+
+def test_group_logprobs_gradients_equal_the_padded_batch_and_grad_off_gives_the_same_bits(model, group):
+    prefix, continuations = group
+    params = list(model.parameters())
+    batch = collate_group(prefix, continuations, PAD)
+    values, mask = group_logprobs(model, batch, chunk_size=5)
+    shared = torch.autograd.grad((values * mask).sum(), params)
+    padded, padded_mask = continuation_logprobs(model, collate([prefix] * 4, continuations, PAD), chunk_size=5)
+    reference = torch.autograd.grad((padded * padded_mask).sum(), params)
+    for g, r in zip(shared, reference):
+        torch.testing.assert_close(g, r, atol=1e-5, rtol=1e-4)
+    with torch.no_grad():  # the learner's old log-probs (no grad) must equal its update's pass bit for bit
+        assert torch.equal(group_logprobs(model, batch, chunk_size=5)[0], values.detach())
+
+
+def test_group_logprobs_run_the_prefix_once(model, group):
+    """P + B*T positions reach the model, not B*(P + T) as in the padded batch."""
+    prefix, continuations = group
+    seen = []
+    hook = model.get_input_embeddings().register_forward_hook(lambda _m, args, _out: seen.append(args[0].numel()))
+    try:
+        with torch.no_grad():
+            group_logprobs(model, collate_group(prefix, continuations, PAD))
+            shared = sum(seen)
+            seen.clear()
+            continuation_logprobs(model, collate([prefix] * 4, continuations, PAD))
+    finally:
+        hook.remove()
+    assert shared == len(prefix) + 4 * 7
+    assert sum(seen) == 4 * (len(prefix) + 7)
+
+
+def test_collate_group_rejects_an_empty_prefix_or_continuation():
+    with pytest.raises(ValueError, match="prefix"):
+        collate_group([], [[1]], PAD)
+    with pytest.raises(ValueError, match="continuations"):
+        collate_group([1], [[2], []], PAD)
+    with pytest.raises(ValueError, match="continuations"):
+        collate_group([1], [], PAD)
 
 
 def test_save_load_round_trip_and_engine_state_dict(model, tmp_path):
