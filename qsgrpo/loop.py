@@ -77,7 +77,8 @@ def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], t
         step = iteration + 1
         update = {("optimizer_step" if k == "step" else k): v for k, v in update.items()
                   if k not in ("version", "groups", "responses")}
-        metrics = {**group_metrics(groups, hq, job.search.max_tokens), **rollout_stats, **update, "step": step,
+        metrics = {**group_metrics(groups, hq, job.search.max_tokens, getattr(tokenizer, "eos_token_id", None)),
+                   **rollout_stats, **update, "step": step,
                    "version": learner.version, "buffer_size": rollouts.buffer_size(),
                    "tokens_generated": rollouts.generated_tokens() - tokens0,
                    "time_rollout": t1 - t0, "time_logprobs": t_logp - t1, "time_update": t2 - t_logp, "time_weight_push": t3 - t2,

@@ -6,16 +6,19 @@ from typing import Sequence
 from actor.groups import Group
 
 
-def group_metrics(groups: Sequence[Group], hq_threshold: float, max_tokens: int | None = None) -> dict[str, float]:
+def group_metrics(groups: Sequence[Group], hq_threshold: float, max_tokens: int | None = None,
+                  eos_id: int | None = None) -> dict[str, float]:
     """Rewards of the training groups, branch and buffer counts, and summed search statistics.
 
     `response_length_mean` is the mean generated length of the groups' responses in tokens. With the
     job's response budget `max_tokens` (SearchConfig: it bounds a whole response), `clip_ratio` is the
     fraction of them that reached it, i.e. were cut by the budget, not ended by the policy (verl's
-    response_length/clip_ratio): near 1 the budget is too small and most responses cannot score.
+    response_length/clip_ratio): near 1 the budget is too small and most responses cannot score. With
+    the policy's `eos_id`, a response whose last budgeted token is its EOS ended, so it is not counted.
     """
     rewards = [m.reward for g in groups for m in g.members]
     lengths = [len(m.token_ids) for g in groups for m in g.members]
+    ended = [bool(m.token_ids) and m.token_ids[-1] == eos_id for g in groups for m in g.members]
     best = [max(m.reward for m in g.members) for g in groups if g.members]  # grpo groups are in sampling order
     searches = [g.search for g in groups if g.search is not None]
     out: dict[str, float] = {
@@ -38,7 +41,7 @@ def group_metrics(groups: Sequence[Group], hq_threshold: float, max_tokens: int 
     for key in ("simulations", "nodes", "generated_tokens", "cached_prefix_tokens", "prefix_tokens"):
         out[f"search_{key}"] = float(sum(getattr(s, key) for s in searches))
     if max_tokens is not None:
-        out["clip_ratio"] = _mean([float(n >= max_tokens) for n in lengths])
+        out["clip_ratio"] = _mean([float(n >= max_tokens and not e) for n, e in zip(lengths, ended)])
     out["search_early_stops"] = float(sum(s.early_stopped for s in searches))
     out["search_cache_hit_ratio"] = (
         out["search_cached_prefix_tokens"] / out["search_prefix_tokens"] if out["search_prefix_tokens"] else 0.0)

@@ -25,3 +25,12 @@ def test_clip_ratio_counts_the_responses_that_reached_the_budget():
     assert out["clip_ratio"] == 2 / 4
     assert out["response_length_mean"] == (6 + 4 + 2 + 6) / 4
     assert "clip_ratio" not in group_metrics(groups, hq_threshold=2.05)  # no budget given, no ratio
+
+
+def test_a_response_whose_eos_is_the_last_budgeted_token_ended_and_is_not_clipped():
+    eos = 2
+    ended = GroupMember((1,) * 5 + (eos,), "r", 1.0, (0.0,) * 6, "roll", 0, 0)  # EOS is token 6 of 6
+    cut = _member(0.0, length=6)
+    groups = [Group("a", (1,), [ended, cut], False, "grpo", "none")]
+    assert group_metrics(groups, hq_threshold=2.05, max_tokens=6, eos_id=eos)["clip_ratio"] == 1 / 2
+    assert group_metrics(groups, hq_threshold=2.05, max_tokens=6)["clip_ratio"] == 1.0  # no EOS known
