@@ -22,6 +22,10 @@ Contracts and settled points:
   gradient norm are not finite is skipped: gradients zeroed, no
   optimiser or scheduler step, counted in `steps_skipped`. The weights stay as they were.
 - A group carries the policy version of its rollouts; `update` refuses one from another version.
+- A text group's passes (reference, old, update) all run its prompt once and the responses on its
+  repeated KV cache (`learner.model.group_logprobs`): P + G*T positions instead of G*(P + T). One
+  path for all three keeps the explicit old log-probs equal to the update's own pass, and the
+  reference's equal to the policy's while the two weights are equal, bit for bit.
 - A VLM policy's groups carry their frames; its learner holds the processor and teacher-forces with
   the frames (`collate_vlm`), so old, reference and new log-probs condition on what the engine saw.
 - `state()` holds model, optimiser, scheduler, step, version and the torch/python RNG states; the
