@@ -264,7 +264,9 @@ def report(payload: dict) -> str:
     text += f"\n{s['groups']} groups, {s['responses']} responses, {s['tokens_per_pass']} padded tokens per pass"
     if "bare_prompt_once_s" in s:
         text += (f"; the learner's passes run each group's prompt once: {s['prompt_once_positions_per_pass']} "
-                 f"positions per pass; update / bare prompt-once {s['update_over_bare_prompt_once']:.3f}")
+                 f"positions per pass; against the bare pass run the same way, update "
+                 f"{s['update_over_bare_prompt_once']:.3f}, ref log-probs + update "
+                 f"{ratio(s['bare_prompt_once_s'], s['logprobs_s'] + s['update_s']):.3f}")
     return text + "\n\n" + targets_table(payload["targets"]) + "\n" + machine_line(payload["machine"])
 
 
