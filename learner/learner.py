@@ -25,7 +25,8 @@ Contracts and settled points:
 - A text group's passes (reference, old, update) all run its prompt once and the responses on its
   repeated KV cache (`learner.model.group_logprobs`): P + G*T positions instead of G*(P + T). One
   path for all three keeps the explicit old log-probs equal to the update's own pass, and the
-  reference's equal to the policy's while the two weights are equal, bit for bit.
+  reference's equal to the policy's while the two weights are equal, bit for bit. A policy whose
+  RoPE is rescaled by each call's length (`learner.model.shares_prompts`) runs padded rows instead.
 - A VLM policy's groups carry their frames; its learner holds the processor and teacher-forces with
   the frames (`collate_vlm`), so old, reference and new log-probs condition on what the engine saw.
 - `state()` holds model, optimiser, scheduler, step, version and the torch/python RNG states; the
@@ -43,8 +44,8 @@ from typing import Literal, Sequence
 import torch
 
 from learner.algos import group_advantages, merge_stats, policy_loss
-from learner.model import (Batch, GroupBatch, collate_group, collate_vlm, continuation_logprobs, group_logprobs,
-                           state_dict_for_engine)
+from learner.model import (Batch, GroupBatch, collate, collate_group, collate_vlm, continuation_logprobs,
+                           group_logprobs, shares_prompts, state_dict_for_engine)
 
 
 class StaleGroupError(ValueError):
@@ -126,6 +127,7 @@ class Learner:
         self.policy = policy.eval().requires_grad_(True)
         self.reference = reference.eval().requires_grad_(False)
         self.pad_id = pad_id
+        self.share_prompts = shares_prompts(policy.config)  # else every pass runs the padded rows
         self.device = next(policy.parameters()).device
         self.params = [p for p in self.policy.parameters()]
         self.optimizer = torch.optim.AdamW(self.params, lr=s.lr, betas=s.betas, weight_decay=s.weight_decay)
@@ -144,6 +146,8 @@ class Learner:
             return collate_vlm(self.processor, prefixes, group.responses, frames, self.pad_id).to(self.device)
         if group.images:
             raise ValueError("a group carries frames but the policy is text-only (no processor)")
+        if not self.share_prompts:
+            return collate([group.prompt_ids] * len(group.responses), group.responses, self.pad_id).to(self.device)
         return collate_group(group.prompt_ids, group.responses, self.pad_id).to(self.device)
 
     @staticmethod

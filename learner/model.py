@@ -156,8 +156,12 @@ def group_logprobs(model: torch.nn.Module, batch: GroupBatch,
     processes P + B*T positions instead of B*(P + T). With grad on, the prefix's gradient is the sum
     over the continuations, as in the padded batch. The values equal `continuation_logprobs` of
     `collate([prefix] * B, continuations)` up to float rounding (another batch shape); one model and
-    one batch give the same bits with grad on or off. Text models only (a VLM's prefix holds frames).
+    one batch give the same bits with grad on or off. Text models only (a VLM's prefix holds frames),
+    and not for a RoPE whose scaling depends on the length of the call (`shares_prompts`).
     """
+    if not shares_prompts(model.config):
+        raise ValueError(f"rope_type {_rope_type(model.config)!r} scales positions by the length of each call; "
+                         "run the padded rows (collate, continuation_logprobs)")
     body, head = model.base_model, model.get_output_embeddings()
     size = batch.input_ids.shape[0]
     prefix = body(input_ids=batch.prefix_ids, use_cache=True)
@@ -170,6 +174,23 @@ def group_logprobs(model: torch.nn.Module, batch: GroupBatch,
     predicting = torch.cat([prefix.last_hidden_state[:, -1:].expand(size, -1, -1), hidden[:, :-1]], dim=1)
     values = _target_logprobs(head, predicting, batch.input_ids, chunk_size)
     return values * batch.mask.to(values.dtype), batch.mask
+
+
+LENGTH_DEPENDENT_ROPE = ("dynamic", "longrope")  # HF rescales these by the sequence length of each forward call
+
+
+def _rope_type(config) -> str | None:
+    for name in ("rope_parameters", "rope_scaling"):
+        params = getattr(config, name, None)
+        if isinstance(params, dict) and (params.get("rope_type") or params.get("type")):
+            return params.get("rope_type") or params.get("type")
+    return None
+
+
+def shares_prompts(config) -> bool:
+    """Whether `group_logprobs` may run a group's prefix on its own: not for a RoPE that HF rescales
+    by each call's length (the prefix's call would see P positions, the padded row P + T)."""
+    return _rope_type(config) not in LENGTH_DEPENDENT_ROPE
 
 
 def gather_continuations(full: torch.Tensor, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:

@@ -180,6 +180,22 @@ def test_every_pass_runs_each_groups_prompt_once():
     assert all(torch.equal(r, o) for r, o in zip(ref, old))
 
 
+def test_a_policy_with_length_scaled_rope_runs_the_padded_rows():
+    torch.manual_seed(0)
+    config = LlamaConfig(vocab_size=100, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=2, max_position_embeddings=8, pad_token_id=PAD,
+                         rope_parameters={"rope_type": "dynamic", "factor": 2.0, "rope_theta": 10000.0})
+    policy = LlamaForCausalLM(config)
+    learner = Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(lr=1e-3, warmup_ratio=0.0, total_steps=10))
+    groups = groups_of()
+    (ref, *_), (old, *_) = learner.ref_logprobs(groups), learner.old_logprobs(groups)
+    g = groups[0]
+    with torch.no_grad():
+        padded, _ = continuation_logprobs(learner.reference, collate([g.prompt_ids] * len(g.responses), g.responses, PAD))
+    assert torch.equal(ref, padded) and torch.equal(old, padded)
+    assert learner.update(groups, None, learner.ref_logprobs(groups))["steps_taken"] == 1
+
+
 def test_nan_guard_skips_poisoned_loss():
     learner = make_learner()
     groups = groups_of()

@@ -8,7 +8,7 @@ import torch
 from transformers import LlamaConfig, LlamaForCausalLM
 
 from learner.model import (collate, collate_group, continuation_logprobs, group_logprobs, load_policy, save_policy,
-                           state_dict_for_engine, token_logprobs)
+                           shares_prompts, state_dict_for_engine, token_logprobs)
 
 PAD = 0
 
@@ -155,6 +155,21 @@ def test_group_logprobs_run_the_prefix_once(model, group):
         hook.remove()
     assert shared == len(prefix) + 4 * 7
     assert sum(seen) == 4 * (len(prefix) + 7)
+
+
+def test_group_logprobs_refuse_a_rope_rescaled_by_the_length_of_each_call():
+    """HF's dynamic NTK RoPE scales by the call's length: the prefix's call (P positions) and the
+    padded row (P + T) would see different positions, so the prompt-once pass is refused."""
+    def llama(**rope):
+        return LlamaConfig(vocab_size=97, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                           num_attention_heads=2, head_dim=16, max_position_embeddings=16, **rope)
+
+    dynamic = llama(rope_parameters={"rope_type": "dynamic", "factor": 2.0, "rope_theta": 10000.0})
+    fixed = llama(rope_parameters={"rope_type": "llama3", "factor": 8.0, "rope_theta": 10000.0, "low_freq_factor": 1.0,
+                                   "high_freq_factor": 4.0, "original_max_position_embeddings": 8})
+    assert shares_prompts(llama()) and shares_prompts(fixed) and not shares_prompts(dynamic)
+    with pytest.raises(ValueError, match="dynamic"):
+        group_logprobs(LlamaForCausalLM(dynamic).eval(), collate_group([1, 2], [[3]], PAD))
 
 
 def test_collate_group_rejects_an_empty_prefix_or_continuation():
