@@ -66,15 +66,34 @@ def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:
     writes responses about that long, so a `search.max_tokens` below the longest of them cuts
     some responses before their answer, and a cut response scores 0; below the shortest of them
     every reward and every gradient is 0. The job still runs; its `clip_ratio` metric shows how
-    many responses were cut. Jobs that name their own `policy.model_path` have no manifest and
-    get no check."""
+    many responses were cut. It records the SFT prompts' lengths too: a longest prompt plus
+    `search.max_tokens` beyond `engine.max_model_len` lets the engine stop those responses early
+    (one that cannot hold the prompt at all is `refuse_short_context`'s). Jobs that name their own
+    `policy.model_path` have no manifest and get no check."""
+    out = []
+    prompts = (manifest or {}).get("prompt_tokens")
+    if prompts and prompts["max"] + job.search.max_tokens > job.engine.max_model_len:
+        out.append(f"engine.max_model_len = {job.engine.max_model_len} is below the longest SFT prompt "
+                   f"({prompts['max']:.0f} tokens) plus search.max_tokens = {job.search.max_tokens}: the engine "
+                   f"stops such a prompt's responses at max_model_len, before the budget")
     lengths = (manifest or {}).get("response_tokens")
     if not lengths or lengths["max"] <= job.search.max_tokens:
-        return []
-    return [f"search.max_tokens = {job.search.max_tokens} is below the longest SFT response of policy "
+        return out
+    return out + [f"search.max_tokens = {job.search.max_tokens} is below the longest SFT response of policy "
             f"preset {job.policy.preset!r} ({lengths['max']:.0f} tokens; median {lengths['p50']:.0f}, "
             f"p95 {lengths['p95']:.0f}): responses that long are cut before their answer and score 0 "
             f"(the clip_ratio metric counts them)"]
+
+
+def refuse_short_context(job: JobConfig, manifest: dict | None) -> None:
+    """A toy build's manifest records its SFT prompts' lengths (the train split, where the hard
+    samples come from); vLLM refuses a prompt that does not fit `engine.max_model_len`, at the first
+    generate, after the engine started. Refused here, before it starts."""
+    lengths = (manifest or {}).get("prompt_tokens")
+    if lengths and job.engine.max_model_len <= lengths["max"]:
+        raise ValueError(f"engine.max_model_len = {job.engine.max_model_len} does not hold the prompts of policy "
+                         f"preset {job.policy.preset!r} (up to {lengths['max']:.0f} tokens, and a response "
+                         f"needs room after them); raise it, e.g. to {int(lengths['max']) + job.search.max_tokens}")
 
 
 def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> list[Sample]:
@@ -263,6 +282,7 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
     seed_everything(job.seed)
     model_dir, data_dir, manifest = prepare_policy(job, progress)
     refuse_vlm(model_dir)
+    refuse_short_context(job, manifest)
     warnings = budget_warnings(job, manifest)
     if job.evaluate and data_dir is None:
         warnings.append("evaluate is on, but a job on its own policy.model_path has no held-out split: "
