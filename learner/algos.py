@@ -7,7 +7,8 @@ T = padded response length; `mask` marks each response's valid (non-pad, respons
 Contract (SPEC 6, matching TRL's `loss_type="grpo"` aggregation):
 - advantage `A_i = (r_i - mean r) / (std r + eps)`, std with Bessel's correction;
 - per token `rho = exp(logp - old_logp)`, `surrogate = min(rho*A, clip(rho, 1-eps, 1+eps)*A)`;
-- k3 KL to the reference `kl = exp(d) - d - 1` with `d = ref_logp - logp` (non-negative);
+- k3 KL to the reference `kl = exp(d) - d - 1` with `d = ref_logp - logp` (non-negative; computed as
+  `expm1(d) - d`, which stays >= 0 in float);
 - per-token objective `surrogate - beta*kl`, mean over each response's valid tokens, then mean
   over the G responses of the group, then mean over the groups of the mini-batch; loss = -objective.
 
@@ -76,7 +77,7 @@ def policy_loss(
     clipped_ratio = torch.clamp(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
     surrogate = torch.minimum(ratio * adv, clipped_ratio * adv)
     d = ref_v - logp_v
-    kl = torch.exp(d) - d - 1.0
+    kl = torch.expm1(d) - d  # = exp(d) - d - 1; never below 0 in float, which exp(d) - d - 1 is near d = 0
     per_token = surrogate - beta * kl
 
     objective = _masked_response_mean(per_token, maskf).mean()

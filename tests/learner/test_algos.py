@@ -114,6 +114,23 @@ def test_kl_zero_when_policy_equals_reference():
     assert abs(float(stats["kl_mean"]) - (math.exp(0.3) - 0.3 - 1)) < 1e-6
 
 
+def test_kl_is_never_negative_and_accurate_near_the_reference():
+    """SPEC 6's k3 term is >= 0; computed as exp(d) - d - 1 in float32 it read below 0 on about 2%
+    of tokens with |d| ~ 1e-3 (a KL metric of -6e-8 was seen in a job)."""
+    torch.manual_seed(0)
+    logp = -torch.rand(64, 512)
+    ref = logp + torch.randn(64, 512) * 1e-3
+    mask = torch.ones(64, 512, dtype=torch.bool)
+    _, stats = policy_loss(logp, logp, ref, torch.zeros(64), mask)
+    d = (ref - logp).double()
+    exact = (torch.expm1(d) - d).mean().item()
+    assert float(stats["kl_mean"]) >= 0.0
+    assert abs(float(stats["kl_mean"]) - exact) < 1e-3 * exact
+    for row in range(64):  # per response, too: each of these means is >= 0
+        _, one = policy_loss(logp[row:row + 1], logp[row:row + 1], ref[row:row + 1], torch.zeros(1), mask[row:row + 1])
+        assert float(one["kl_mean"]) >= 0.0
+
+
 def test_clipping_on_hand_made_ratios():
     ratios = torch.tensor([0.5, 0.9, 1.1, 1.5])
     old = torch.full((1, 4), -1.0)
