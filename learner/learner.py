@@ -140,14 +140,14 @@ class Learner:
     def _batch(self, group: TrainGroup) -> Batch | GroupBatch:
         """A text group as one prompt and its responses (`group_logprobs` runs the prompt once); a
         VLM group as padded prompt+response rows with its frames (`collate_vlm`)."""
+        prefixes = [group.prompt_ids] * len(group.responses)
         if self.processor is not None:
-            prefixes = [group.prompt_ids] * len(group.responses)
             frames = [list(group.images)] * len(group.responses)
             return collate_vlm(self.processor, prefixes, group.responses, frames, self.pad_id).to(self.device)
         if group.images:
             raise ValueError("a group carries frames but the policy is text-only (no processor)")
         if not self.share_prompts:
-            return collate([group.prompt_ids] * len(group.responses), group.responses, self.pad_id).to(self.device)
+            return collate(prefixes, group.responses, self.pad_id).to(self.device)
         return collate_group(group.prompt_ids, group.responses, self.pad_id).to(self.device)
 
     @staticmethod

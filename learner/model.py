@@ -91,7 +91,6 @@ def token_logprobs(model: torch.nn.Module, input_ids: torch.Tensor, attention_ma
     """
     body, head = model.base_model, model.get_output_embeddings()
     hidden = body(input_ids=input_ids, attention_mask=attention_mask, **model_inputs).last_hidden_state
-    batch, length = input_ids.shape
     shifted = _target_logprobs(head, hidden[:, :-1], input_ids[:, 1:], chunk_size)
     out = F.pad(shifted, (1, 0))
     return out * attention_mask.to(out.dtype)
