@@ -18,7 +18,6 @@ def group_metrics(groups: Sequence[Group], hq_threshold: float, max_tokens: int 
     """
     rewards = [m.reward for g in groups for m in g.members]
     lengths = [len(m.token_ids) for g in groups for m in g.members]
-    ended = [bool(m.token_ids) and m.token_ids[-1] == eos_id for g in groups for m in g.members]
     best = [max(m.reward for m in g.members) for g in groups if g.members]  # grpo groups are in sampling order
     searches = [g.search for g in groups if g.search is not None]
     out: dict[str, float] = {
@@ -41,6 +40,7 @@ def group_metrics(groups: Sequence[Group], hq_threshold: float, max_tokens: int 
     for key in ("simulations", "nodes", "generated_tokens", "cached_prefix_tokens", "prefix_tokens"):
         out[f"search_{key}"] = float(sum(getattr(s, key) for s in searches))
     if max_tokens is not None:
+        ended = [bool(m.token_ids) and m.token_ids[-1] == eos_id for g in groups for m in g.members]
         out["clip_ratio"] = _mean([float(n >= max_tokens and not e) for n, e in zip(lengths, ended)])
     out["search_early_stops"] = float(sum(s.early_stopped for s in searches))
     out["search_cache_hit_ratio"] = (
