@@ -28,7 +28,9 @@ Contracts and settled points:
   reference's equal to the policy's while the two weights are equal, bit for bit. A policy whose
   RoPE is rescaled by each call's length (`learner.model.shares_prompts`) runs padded rows instead.
 - A VLM policy's groups carry their frames; its learner holds the processor and teacher-forces with
-  the frames (`collate_vlm`), so old, reference and new log-probs condition on what the engine saw.
+  the frames (`collate_vlm_group`), so old, reference and new log-probs condition on what the engine
+  saw. Its passes too run the prompt once, frames included: the vision tower encodes a group's frames
+  once per pass, not once per response.
 - `state()` holds model, optimiser, scheduler, step, version and the torch/python RNG states; the
   reference is not in it (it is the SFT policy, rebuilt from its source on resume).
 The learner knows nothing about engines, buffers, search or rewards beyond the numbers in a group.
@@ -44,8 +46,8 @@ from typing import Literal, Sequence
 import torch
 
 from learner.algos import group_advantages, merge_stats, policy_loss
-from learner.model import (Batch, GroupBatch, collate, collate_group, collate_vlm, continuation_logprobs,
-                           group_logprobs, shares_prompts, state_dict_for_engine)
+from learner.model import (Batch, GroupBatch, collate, collate_group, collate_vlm, collate_vlm_group,
+                           continuation_logprobs, group_logprobs, shares_prompts, state_dict_for_engine)
 
 
 class StaleGroupError(ValueError):
@@ -138,17 +140,21 @@ class Learner:
         self.steps_skipped = 0  # non-finite steps skipped over the learner's life
 
     def _batch(self, group: TrainGroup) -> Batch | GroupBatch:
-        """A text group as one prompt and its responses (`group_logprobs` runs the prompt once); a
-        VLM group as padded prompt+response rows with its frames (`collate_vlm`)."""
+        """A group as one prompt (with a VLM's frames) and its responses, `group_logprobs` running
+        the prompt once; as padded prompt+response rows where the RoPE forbids it."""
         prefixes = [group.prompt_ids] * len(group.responses)
-        if self.processor is not None:
-            frames = [list(group.images)] * len(group.responses)
-            return collate_vlm(self.processor, prefixes, group.responses, frames, self.pad_id).to(self.device)
-        if group.images:
+        if group.images and self.processor is None:
             raise ValueError("a group carries frames but the policy is text-only (no processor)")
-        if not self.share_prompts:
-            return collate(prefixes, group.responses, self.pad_id).to(self.device)
-        return collate_group(group.prompt_ids, group.responses, self.pad_id).to(self.device)
+        if self.processor is not None and self.share_prompts:
+            batch = collate_vlm_group(self.processor, group.prompt_ids, group.responses, group.images, self.pad_id)
+        elif self.processor is not None:
+            frames = [list(group.images)] * len(group.responses)
+            batch = collate_vlm(self.processor, prefixes, group.responses, frames, self.pad_id)
+        elif self.share_prompts:
+            batch = collate_group(group.prompt_ids, group.responses, self.pad_id)
+        else:
+            batch = collate(prefixes, group.responses, self.pad_id)
+        return batch.to(self.device)
 
     @staticmethod
     def _logprobs(model: torch.nn.Module, batch: Batch | GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:

@@ -10,7 +10,8 @@ Contracts:
 - `continuation_logprobs` gives the `(B, T)` log-probs aligned with the continuation tokens, the same
   quantity the rollout engine reports per generated token (SPEC 0: raw, temperature 1).
   `group_logprobs` gives them, up to float rounding, for a group (`collate_group`: one prefix, B
-  continuations), running the prefix once; the learner uses it for text policies.
+  continuations; `collate_vlm_group` for a VLM's, with its frames), running the prefix once; the
+  learner uses it for every policy whose RoPE allows it (`shares_prompts`).
 - Weights move in the standard HF layout with safetensors; `state_dict_for_engine` gives HF parameter
   names, which vLLM's checkpoint loaders (Llama, Qwen2-VL) accept; it must be complete (vLLM's in-place
   reload rebuilds each layer from the names it receives).
@@ -127,9 +128,13 @@ class GroupBatch:
     prefix_ids: torch.Tensor  # (1, P) long
     input_ids: torch.Tensor  # (B, T) long, the continuations, `pad_id` after each
     mask: torch.Tensor  # (B, T) bool, True on continuation tokens
+    prefix_inputs: dict = field(default_factory=dict)  # the prefix's extra forward kwargs (a VLM's frames)
+    vlm: bool = False  # positions passed explicitly (`group_logprobs`)
 
     def to(self, device: torch.device | str) -> "GroupBatch":
-        return GroupBatch(self.prefix_ids.to(device), self.input_ids.to(device), self.mask.to(device))
+        moved = {k: v.to(device) for k, v in self.prefix_inputs.items()}
+        return GroupBatch(self.prefix_ids.to(device), self.input_ids.to(device), self.mask.to(device), moved,
+                          self.vlm)
 
 
 def collate_group(prefix: Sequence[int], continuations: Sequence[Sequence[int]], pad_id: int) -> GroupBatch:
@@ -156,34 +161,63 @@ def group_logprobs(model: torch.nn.Module, batch: GroupBatch,
     processes P + B*T positions instead of B*(P + T). With grad on, the prefix's gradient is the sum
     over the continuations, as in the padded batch. The values equal `continuation_logprobs` of
     `collate([prefix] * B, continuations)` up to float rounding (another batch shape); one model and
-    one batch give the same bits with grad on or off. Text models only (a VLM's prefix holds frames),
-    and not for a RoPE whose scaling depends on the length of the call (`shares_prompts`).
+    one batch give the same bits with grad on or off. Not for a RoPE whose scaling depends on the
+    length of the call (`shares_prompts`).
+
+    A VLM group (`collate_vlm_group`) runs its frames through the vision tower once, with the prefix.
+    Its positions are passed explicitly, so no position state a VLM body keeps between calls (Qwen-VL's
+    `rope_deltas`) enters: multimodal RoPE positions for the prefix (`get_rope_index`, where the body
+    has one and the prefix has frames), then the text positions that follow it.
     """
     if not shares_prompts(model.config):
         raise ValueError(f"rope_type {_rope_type(model.config)!r} scales positions by the length of each call; "
                          "run the padded rows (collate, continuation_logprobs)")
     body, head = model.base_model, model.get_output_embeddings()
-    size = batch.input_ids.shape[0]
-    prefix = body(input_ids=batch.prefix_ids, use_cache=True)
+    size, width = batch.input_ids.shape
+    prefix_kwargs, positions = dict(batch.prefix_inputs), {}
+    if batch.vlm:
+        prefix_positions, start = _prefix_positions(body, batch)
+        prefix_kwargs["position_ids"] = prefix_positions
+        steps = torch.arange(width, device=batch.input_ids.device) + start
+        positions["position_ids"] = steps.unsqueeze(0).expand(size, -1)
+    prefix = body(input_ids=batch.prefix_ids, use_cache=True, **prefix_kwargs)
     cache = prefix.past_key_values
     cache.batch_repeat_interleave(size)
     attention_mask = torch.cat([batch.mask.new_ones((size, batch.prefix_ids.shape[1])), batch.mask], dim=1).long()
     hidden = body(input_ids=batch.input_ids, attention_mask=attention_mask, past_key_values=cache,
-                  use_cache=True).last_hidden_state
+                  use_cache=True, **positions).last_hidden_state
     # continuation token 0 is predicted at the prefix's last position, token t at continuation position t-1
     predicting = torch.cat([prefix.last_hidden_state[:, -1:].expand(size, -1, -1), hidden[:, :-1]], dim=1)
     values = _target_logprobs(head, predicting, batch.input_ids, chunk_size)
     return values * batch.mask.to(values.dtype), batch.mask
 
 
+def _prefix_positions(body: torch.nn.Module, batch: GroupBatch) -> tuple[torch.Tensor, torch.Tensor | int]:
+    """A VLM group's prefix position ids and the position of its first continuation token.
+
+    With multimodal RoPE (a body with `get_rope_index` and a prefix with `mm_token_type_ids`): the
+    (3, 1, P) ids that `get_rope_index` gives the prefix, and `P + delta` after it (HF's own rule for
+    the text that follows: cache position plus the prefix's rope delta). Else 0..P-1, then P.
+    """
+    length = batch.prefix_ids.shape[1]
+    if "mm_token_type_ids" in batch.prefix_inputs and hasattr(body, "get_rope_index"):
+        inputs = batch.prefix_inputs
+        ids, delta = body.get_rope_index(batch.prefix_ids, mm_token_type_ids=inputs["mm_token_type_ids"],
+                                         image_grid_thw=inputs.get("image_grid_thw"))
+        return ids, length + delta.reshape(())
+    return torch.arange(length, device=batch.prefix_ids.device).unsqueeze(0), length
+
+
 LENGTH_DEPENDENT_ROPE = ("dynamic", "longrope")  # HF rescales these by the sequence length of each forward call
 
 
 def _rope_type(config) -> str | None:
-    for name in ("rope_parameters", "rope_scaling"):
-        params = getattr(config, name, None)
-        if isinstance(params, dict) and (params.get("rope_type") or params.get("type")):
-            return params.get("rope_type") or params.get("type")
+    """The RoPE type of a config, or of its text model's (a VLM's `text_config`)."""
+    for part in (config, getattr(config, "text_config", None)):
+        for name in ("rope_parameters", "rope_scaling"):
+            params = getattr(part, name, None)
+            if isinstance(params, dict) and (params.get("rope_type") or params.get("type")):
+                return params.get("rope_type") or params.get("type")
     return None
 
 
@@ -280,6 +314,34 @@ def collate_vlm(processor, prefixes: Sequence[Sequence[int]], continuations: Seq
     other processor expands a placeholder into what it makes of its own image token with that one
     frame (`processor(text=[image_token], images=[[frame]])`), the expansion vLLM applies too.
     """
+    expanded, vision = _expand_frames(processor, prefixes, continuations, images)
+    batch = collate(expanded, continuations, pad_id)
+    batch.model_inputs = vision
+    if _is_qwen_vl(processor) and vision:
+        batch.model_inputs["mm_token_type_ids"] = (batch.input_ids == processor.image_token_id).long() * batch.attention_mask
+    return batch
+
+
+def collate_vlm_group(processor, prefix: Sequence[int], continuations: Sequence[Sequence[int]],
+                      images: Sequence[str], pad_id: int) -> GroupBatch:
+    """`collate_group` for a VLM group: one prefix with its frames (expanded as in `collate_vlm`),
+    processed once, and B continuations; `group_logprobs` runs prefix and frames once."""
+    (expanded,), vision = _expand_frames(processor, [prefix], continuations, [images])
+    batch = collate_group(expanded, continuations, pad_id)
+    batch.prefix_inputs, batch.vlm = vision, True
+    if _is_qwen_vl(processor) and vision:
+        batch.prefix_inputs["mm_token_type_ids"] = (batch.prefix_ids == processor.image_token_id).long()
+    return batch
+
+
+def _is_qwen_vl(processor) -> bool:
+    return hasattr(processor.image_processor, "merge_size")
+
+
+def _expand_frames(processor, prefixes: Sequence[Sequence[int]], continuations: Sequence[Sequence[int]],
+                   images: Sequence[Sequence[str]]) -> tuple[list[list[int]], dict]:
+    """Prefixes with each placeholder expanded to its frame's tokens, and the frames' pixel inputs
+    ({} when no row has a frame); see `collate_vlm`."""
     from PIL import Image
 
     image_token_id = processor.image_token_id
@@ -290,9 +352,8 @@ def collate_vlm(processor, prefixes: Sequence[Sequence[int]], continuations: Seq
         raise ValueError("a continuation holds the image placeholder token, which the model would read as a frame")
     opened = {p: Image.open(p).convert("RGB") for row in images for p in row}
     if not opened:
-        return collate(prefixes, continuations, pad_id)
-    qwen = hasattr(processor.image_processor, "merge_size")
-    if qwen:
+        return [list(p) for p in prefixes], {}
+    if _is_qwen_vl(processor):
         vision = processor.image_processor(images=[opened[p] for row in images for p in row], return_tensors="pt")
         counts = iter((vision["image_grid_thw"].prod(dim=-1) // processor.image_processor.merge_size**2).tolist())
         spans = [[image_token_id] * next(counts) for row in images for _ in row]
@@ -303,11 +364,7 @@ def collate_vlm(processor, prefixes: Sequence[Sequence[int]], continuations: Seq
         spans = [per_frame[p] for row in images for p in row]
     spans_iter = iter(spans)
     expanded = [[u for t in prefix for u in (next(spans_iter) if t == image_token_id else [t])] for prefix in prefixes]
-    batch = collate(expanded, continuations, pad_id)
-    batch.model_inputs = dict(vision)
-    if qwen:
-        batch.model_inputs["mm_token_type_ids"] = (batch.input_ids == image_token_id).long() * batch.attention_mask
-    return batch
+    return expanded, dict(vision)
 
 
 def _frame_tokens(processor, frame) -> list[int]:

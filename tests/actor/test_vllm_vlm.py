@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from actor.engine import SampleRequest, ScoreRequest
-from learner.model import collate_vlm, continuation_logprobs, load_policy, state_dict_for_engine, vlm_processor
+from learner.model import (collate_vlm, collate_vlm_group, continuation_logprobs, group_logprobs, load_policy,
+                           state_dict_for_engine, vlm_processor)
 from policy.prompting import encode_chat_prompt, prompt_inputs
 from qsgrpo.config import JobConfig
 from tests.vlm_policy import assert_learner_matches_engine
@@ -68,10 +69,15 @@ def test_frames_reach_vllm_and_the_learner_scores_what_the_engine_sampled(vlm_po
     [[other]] = vlm_engine.sample([SampleRequest(prefix, n=1, max_tokens=24, seed=1, images=frames[::-1])])
     assert again.token_ids == out[0].token_ids
     assert other.logprobs != out[0].logprobs  # the frames, in their order, reach the model
-    learner = learner_logprobs(load_policy(model_dir), processor, prefix, frames, out)
+    model = load_policy(model_dir)
+    learner = learner_logprobs(model, processor, prefix, frames, out)
+    with torch.no_grad():  # the learner's own path: prompt and frames once for the group
+        grouped, _ = group_logprobs(model, collate_vlm_group(processor, prefix, [c.token_ids for c in out], frames,
+                                                             pad_id=processor.tokenizer.pad_token_id))
     scored = vlm_engine.score([ScoreRequest(prefix, tuple(c.token_ids), images=frames) for c in out])
     for b, c in enumerate(out):
         assert c.logprobs == pytest.approx(learner[b], abs=1e-4)
+        assert c.logprobs == pytest.approx(grouped[b, : len(c.token_ids)].tolist(), abs=1e-4)
         assert scored[b] == pytest.approx(c.logprobs, abs=1e-4)
 
 

@@ -46,7 +46,10 @@ def vlm_learner(**settings) -> Learner:
 def test_reference_logprobs_condition_on_the_frames(frames):
     learner = vlm_learner()
     group = TrainGroup(prompt_ids=PROMPT, responses=RESPONSES, rewards=[1.0, 0.0], images=tuple(frames))
+    patches = []
+    learner.reference.model.visual.register_forward_hook(lambda module, args, out: patches.append(args[0].shape[0]))
     (ref,) = learner.ref_logprobs([group])
+    assert patches == [len(frames) * 4 * 6]  # the group's frames once (4 x 6 patches each), not once per response
     expected = direct_logprobs(learner.reference, frames)
     for i, row in enumerate(expected):
         assert ref[i, : len(row)].tolist() == pytest.approx(row, abs=1e-5)
@@ -77,3 +80,49 @@ def test_a_text_checkpoint_gets_no_processor(toy_cache):
     from learner.model import vlm_processor
 
     assert vlm_processor(toy_cache / "tiny" / "model") is None
+
+
+def test_a_vlm_group_runs_its_prompt_and_frames_once_and_equals_the_padded_rows(frames):
+    """`collate_vlm_group` + `group_logprobs` (what the learner runs): the vision tower sees each frame
+    once, not once per response, and values and gradients equal the padded rows' (`collate_vlm`), with
+    multimodal RoPE positions, even when the model holds a stale `rope_deltas` from an earlier call."""
+    from learner.model import collate_vlm, collate_vlm_group, continuation_logprobs, group_logprobs
+
+    model = tiny_qwen2_vl()
+    patches = []
+    model.model.visual.register_forward_hook(lambda module, args, out: patches.append(args[0].shape[0]))
+    grouped = collate_vlm_group(processor(), PROMPT, RESPONSES, frames, PAD)
+    padded = collate_vlm(processor(), [PROMPT] * len(RESPONSES), RESPONSES, [frames] * len(RESPONSES), PAD)
+
+    def run(fn, batch):
+        model.zero_grad()
+        model.model.rope_deltas = torch.tensor([[5]])  # as an earlier generate call could leave it
+        values, mask = fn(model, batch)
+        (values * torch.arange(1, values.numel() + 1).reshape(values.shape)).sum().backward()
+        return values.detach(), mask, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    group_values, group_mask, group_grads = run(group_logprobs, grouped)
+    padded_values, padded_mask, padded_grads = run(continuation_logprobs, padded)
+    per_frame = 4 * 6  # a 56 x 84 frame is 4 x 6 patches of 14
+    assert patches == [len(frames) * per_frame, len(RESPONSES) * len(frames) * per_frame]
+    assert torch.equal(group_mask, padded_mask)
+    assert torch.allclose(group_values, padded_values, atol=1e-5)
+    assert set(group_grads) == set(padded_grads) and any("visual" in n for n in group_grads)
+    for name, grad in group_grads.items():  # float rounding of another batch shape, relative to the scale
+        scale = padded_grads[name].abs().max()
+        assert (grad - padded_grads[name]).abs().max() <= 1e-5 * scale, name
+
+
+def test_a_vlm_group_without_frames_takes_text_positions_whatever_the_model_last_saw():
+    """A frameless sample of a VLM policy: plain 0..L-1 positions, not a stale multimodal delta."""
+    from learner.model import collate_vlm_group, group_logprobs
+
+    model = tiny_qwen2_vl()
+    model.model.rope_deltas = torch.tensor([[5]])
+    with torch.no_grad():
+        values, _ = group_logprobs(model, collate_vlm_group(processor(), [7, 8, 9], RESPONSES, (), PAD))
+        model.model.rope_deltas = None
+        for b, response in enumerate(RESPONSES):
+            logp = model(input_ids=torch.tensor([[7, 8, 9] + response])).logits[0].log_softmax(-1)
+            expected = [logp[2 + j, t].item() for j, t in enumerate(response)]
+            assert values[b, : len(response)].tolist() == pytest.approx(expected, abs=1e-5)
