@@ -11,8 +11,8 @@ import os
 import pytest
 import torch
 
-from bench import (bench_e2e, bench_engine, bench_latency, bench_learner, bench_scoring, bench_weight_push, experiment,
-                   report, search_probe)
+from bench import (bench_e2e, bench_engine, bench_latency, bench_learner, bench_learner_vlm, bench_scoring,
+                   bench_weight_push, experiment, report, search_probe)
 from bench.common import (Run, Stopwatch, TimedEngine, check_payload, cpu_label, fmt, format_table, machine_line,
                           mean_spread, percentile, ratio, summary_stats, target, write_json)
 
@@ -207,6 +207,29 @@ def test_padded_tokens_and_throughput_ratios():
     t2 = bench_learner.throughputs(tokens=1000, logprobs_s=0.5, update_s=2.0, bare_s=1.6, passes=2)
     assert (t2["update_tokens_per_s"], t2["bare_tokens_per_s"]) == (pytest.approx(1000.0), pytest.approx(1250.0))
     assert t2["learner_tokens_per_s"] == pytest.approx(2000 / 2.5) and t2["update_over_bare"] == pytest.approx(0.8)
+
+
+def test_the_vlm_learner_bench_runs_and_counts_the_frames_each_side_encodes(tmp_path, capsys, monkeypatch):
+    """A tiny run end to end: 3 responses to 2 frames of 56 px (4 x 4 patches of 14 each, 4 tokens after
+    the 2 x 2 merge); the padded sides encode the frames once per response, the learner once per group
+    and pass."""
+    out = tmp_path / "learner_vlm.json"
+    monkeypatch.setattr(bench_learner_vlm, "set_threads", lambda n: None)  # leave this process's threads alone
+    bench_learner_vlm.main(["--frames", "2", "--frame-size", "56", "--g", "3", "--groups", "1", "--prompt-tokens", "2",
+                            "--response-tokens", "4", "--hidden", "64", "--layers", "1", "--vision-hidden", "32",
+                            "--vision-layers", "1", "--vocab", "64", "--repeats", "1", "--out", str(out),
+                            "--doc", str(tmp_path / "RESULTS.md")])
+    payload = json.loads(out.read_text())
+    check_payload(payload)
+    r = payload["results"]
+    assert r["patches_per_group_pass"] == {"bare": 3 * 2 * 16, "learner": 2 * 16, "learner_padded": 3 * 2 * 16}
+    assert r["trained_tokens"] == 3 * 4 and r["prompt_positions"] == 2 + 2 * (1 + 16 // 4 + 1) + 8
+    assert r["prompt_once_speedup"] == pytest.approx(r["median_s"]["learner_padded"] / r["median_s"]["learner"])
+    assert payload["targets"][0]["value"] == pytest.approx(r["median_s"]["bare"] / r["median_s"]["learner"])
+    assert "patches per group pass" in capsys.readouterr().out
+    doc = (tmp_path / "RESULTS.md").read_text()
+    assert report.VLM_BEGIN in doc and "synthetic Qwen2-VL" in doc
+    assert f"| learner_vlm | {payload['targets'][0]['target']} | {r['learner_over_bare']:.3f} | >= 0.7 |" in doc
 
 
 # --------------------------------------------------------------------------------------- e2e
