@@ -81,16 +81,17 @@ def learner_settings(job: JobConfig):
                            adv_eps=o.adv_eps)
 
 
-def build_learner(job: JobConfig, model_dir: str, tokenizer=None):
+def build_learner(job: JobConfig, model_dir: str, tokenizer=None, processor=None):
     """The job's learner: policy and frozen reference both from the SFT dir, its pad id (from
     `tokenizer`, loaded from the dir when not given), and a VLM policy's processor (so the learner
-    sees the frames the engine sampled with). The one-process backend and the Ray learner actor
-    both build it here."""
+    sees the frames the engine sampled with; `processor`, where the caller has loaded it already,
+    else from the dir). The one-process backend and the Ray learner actor both build it here."""
     from learner.learner import Learner
     from learner.model import load_policy, vlm_processor
     from policy.tokenizer import load_tokenizer, special_ids
 
-    processor = vlm_processor(model_dir)
+    if processor is None:
+        processor = vlm_processor(model_dir)
     if processor is None:
         pad = special_ids(tokenizer if tokenizer is not None else load_tokenizer(model_dir))["pad"]
     else:  # a VLM's own tokenizer, which need not hold the toy policy's special tokens

@@ -340,7 +340,7 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer, processor=
         return rollouts, learner
     from actor.worker import RolloutWorker
 
-    learner = build_learner(job, str(model_dir), tokenizer)
+    learner = build_learner(job, str(model_dir), tokenizer, processor)
     return LocalRollouts(RolloutWorker(engine, make_buffer(job), tokenizer, job, processor)), learner
 
 

@@ -35,12 +35,17 @@ def vlm_job(vlm_policy, tmp_path, monkeypatch):
 
 
 def test_a_vlm_job_trains_on_its_frames_and_checkpoints_a_servable_vlm(vlm_job, vlm_policy):
+    import learner.model
     from learner.model import is_vlm_checkpoint, load_policy, vlm_processor
     from policy.evaluate import evaluate_model
     from qsgrpo.run import run_training
 
     model_dir, samples = vlm_policy
-    summary = run_training(vlm_job)
+    loads = []
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(learner.model, "vlm_processor", lambda path: loads.append(str(path)) or vlm_processor(path))
+        summary = run_training(vlm_job)
+    assert loads == [str(model_dir)]  # the driver loads the processor once, for the worker and the learner
     assert summary["state"] == "succeeded" and summary["hard_samples"] == 3
     rows = [json.loads(line) for line in open(f"{vlm_job.out_dir}/metrics.jsonl")]
     assert [r["step"] for r in rows] == [1, 2] and all(r["reward_errors"] == 0 for r in rows)
