@@ -126,3 +126,21 @@ def test_a_vlm_group_without_frames_takes_text_positions_whatever_the_model_last
             logp = model(input_ids=torch.tensor([[7, 8, 9] + response])).logits[0].log_softmax(-1)
             expected = [logp[2 + j, t].item() for j, t in enumerate(response)]
             assert values[b, : len(response)].tolist() == pytest.approx(expected, abs=1e-5)
+
+
+@pytest.mark.parametrize("family", ["qwen2_5_vl", "qwen3_vl"])
+def test_the_other_qwen_vl_position_rules_give_a_group_the_padded_rows_values(frames, family):
+    """Qwen2.5-VL (windowed vision attention) and Qwen3-VL (deepstack features, interleaved
+    multimodal RoPE) through the learner's group path: the padded rows' values, a stale
+    `rope_deltas` notwithstanding."""
+    from learner.model import collate_vlm, collate_vlm_group, continuation_logprobs, group_logprobs, shares_prompts
+    from tests.learner.tiny_vlm import tiny_qwen_vl_family
+
+    model, vlm = tiny_qwen_vl_family(family)
+    assert shares_prompts(model.config)
+    with torch.no_grad():
+        model.model.rope_deltas = torch.tensor([[5]])
+        grouped, _ = group_logprobs(model, collate_vlm_group(vlm, PROMPT, RESPONSES, frames, PAD))
+        model.model.rope_deltas = None
+        padded, _ = continuation_logprobs(model, collate_vlm(vlm, [PROMPT] * 2, RESPONSES, [frames] * 2, PAD))
+    assert torch.allclose(grouped, padded, atol=1e-5)
