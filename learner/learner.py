@@ -30,7 +30,8 @@ Contracts and settled points:
 - A VLM policy's groups carry their frames; its learner holds the processor and teacher-forces with
   the frames (`collate_vlm_group`), so old, reference and new log-probs condition on what the engine
   saw. Its passes too run the prompt once, frames included: the vision tower encodes a group's frames
-  once per pass, not once per response.
+  once per pass, not once per response. The batches of the reference (or old) pass are kept for the
+  update over the same groups, so the frames are opened and processed once per iteration.
 - `state()` holds model, optimiser, scheduler, step, version and the torch/python RNG states; the
   reference is not in it (it is the SFT policy, rebuilt from its source on resume).
 The learner knows nothing about engines, buffers, search or rewards beyond the numbers in a group.
@@ -138,6 +139,7 @@ class Learner:
         self.step = 0  # optimiser steps taken
         self.version = version  # policy version: +1 per update() call
         self.steps_skipped = 0  # non-finite steps skipped over the learner's life
+        self._kept = None  # (content keys, batches) of the last no-grad pass (`_batches`)
 
     def _batch(self, group: TrainGroup) -> Batch | GroupBatch:
         """A group as one prompt (with a VLM's frames) and its responses, `group_logprobs` running
@@ -162,9 +164,21 @@ class Learner:
             return group_logprobs(model, batch)
         return continuation_logprobs(model, batch)
 
+    def _batches(self, groups: Sequence[TrainGroup], keep: bool) -> list[Batch | GroupBatch]:
+        """Each group's `_batch`, reused from the last call if that was over the same groups (by
+        content: Ray sends them to each call anew), so a VLM group's frames are opened and processed
+        once per iteration, not once per pass. `keep`: hold them for the next call (the no-grad
+        passes); `update` takes them and holds nothing after it."""
+        keys = [(tuple(g.prompt_ids), tuple(map(tuple, g.responses)), tuple(g.images)) for g in groups]
+        kept, self._kept = self._kept, None
+        batches = kept[1] if kept is not None and kept[0] == keys else [self._batch(g) for g in groups]
+        if keep:
+            self._kept = (keys, batches)
+        return batches
+
     @torch.no_grad()
     def _teacher_forced(self, model: torch.nn.Module, groups: Sequence[TrainGroup]) -> list[torch.Tensor]:
-        return [self._logprobs(model, self._batch(g))[0] for g in groups]
+        return [self._logprobs(model, batch)[0] for batch in self._batches(groups, keep=True)]
 
     def old_logprobs(self, groups: Sequence[TrainGroup]) -> list[torch.Tensor]:
         """Per group (G, T) token log-probs under the current policy (pi_old before update)."""
@@ -192,9 +206,9 @@ class Learner:
         self._check(groups, old, ref)
         s = self.settings
         prepared = [
-            [self._batch(g), None if old is None else old[i].to(self.device), ref[i].to(self.device),
+            [batch, None if old is None else old[i].to(self.device), ref[i].to(self.device),
              group_advantages(torch.tensor(g.rewards, dtype=torch.float32, device=self.device), s.adv_eps)]
-            for i, g in enumerate(groups)
+            for i, (g, batch) in enumerate(zip(groups, self._batches(groups, keep=False)))
         ]
         steps = [self._step(prepared) for _ in range(s.updates_per_iteration)]
         self.version += 1

@@ -144,3 +144,29 @@ def test_the_other_qwen_vl_position_rules_give_a_group_the_padded_rows_values(fr
         model.model.rope_deltas = None
         padded, _ = continuation_logprobs(model, collate_vlm(vlm, [PROMPT] * 2, RESPONSES, [frames] * 2, PAD))
     assert torch.allclose(grouped, padded, atol=1e-5)
+
+
+def test_an_iteration_processes_a_groups_frames_once_and_keeps_nothing_after_the_update(frames, monkeypatch):
+    """The reference pass's batches serve the update over the same groups (matched by content, as
+    Ray delivers them anew); other groups, or the next iteration, are processed afresh."""
+    import learner.model
+
+    calls = []
+    expand = learner.model._expand_frames
+    monkeypatch.setattr(learner.model, "_expand_frames", lambda *a: calls.append(1) or expand(*a))
+    vlm = vlm_learner()
+    group = TrainGroup(prompt_ids=PROMPT, responses=RESPONSES, rewards=[1.0, 0.0], images=tuple(frames), version=0)
+    (ref,) = vlm.ref_logprobs([group])
+    vlm.update([copy.deepcopy(group)], None, [ref])  # equal content, another object
+    assert len(calls) == 1
+    other = TrainGroup(prompt_ids=PROMPT, responses=[[10, 11, 13], [13, 15]], rewards=[0.0, 1.0],
+                       images=tuple(frames), version=1)
+    twin = copy.deepcopy(vlm)
+    (ref,) = vlm.ref_logprobs([group])
+    vlm.update([other], None, [ref])  # not the groups of the kept batches: its own rows
+    assert len(calls) == 3 and vlm._kept is None
+    twin.update([other], None, [ref])  # the same step with nothing kept
+    for (name, a), b in zip(vlm.policy.named_parameters(), twin.policy.parameters()):
+        assert torch.equal(a, b), name
+    vlm.ref_logprobs([group])
+    assert len(calls) == 5  # nothing was kept past the update
