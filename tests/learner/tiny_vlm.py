@@ -1,4 +1,5 @@
-"""A tiny random Qwen2-VL and frames for it: the VLM branch of the learner, on CPU, without a download.
+"""A tiny random Qwen2-VL (and Qwen2.5-VL / Qwen3-VL, `tiny_qwen_vl_family`) and frames for it: the
+VLM branch of the learner, on CPU, without a download.
 
 The model's full processor needs torchvision (absent on CPU), so `processor()` holds only its image
 processor and image token id, the two parts `learner.model.collate_vlm` uses."""
