@@ -34,6 +34,9 @@ Contracts and settled points:
   update over the same groups, so the frames are opened and processed once per iteration.
 - `state()` holds model, optimiser, scheduler, step, version and the torch/python RNG states; the
   reference is not in it (it is the SFT policy, rebuilt from its source on resume).
+- Device: the learner computes where its policy lives (`qsgrpo.local.build_learner` places policy
+  and reference by `optim.device`); every batch goes there. What it returns for others to keep or
+  send, `state()` and `cpu_policy()`, is on the CPU, so a driver without a GPU can hold it.
 The learner knows nothing about engines, buffers, search or rewards beyond the numbers in a group.
 """
 from __future__ import annotations
@@ -132,6 +135,8 @@ class Learner:
         self.pad_id = pad_id
         self.share_prompts = shares_prompts(policy.config)  # else every pass runs the padded rows
         self.device = next(policy.parameters()).device
+        if next(reference.parameters()).device != self.device:
+            raise ValueError(f"the reference is on {next(reference.parameters()).device}, the policy on {self.device}")
         self.params = [p for p in self.policy.parameters()]
         self.optimizer = torch.optim.AdamW(self.params, lr=s.lr, betas=s.betas, weight_decay=s.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -280,11 +285,17 @@ class Learner:
         """A snapshot of the policy under HF names for the engines (later steps do not change it)."""
         return {name: t.clone() for name, t in state_dict_for_engine(self.policy).items()}
 
+    def cpu_policy(self) -> torch.nn.Module:
+        """The policy as a CPU module (to save or send where there is no GPU): the policy itself when
+        it lives on the CPU, else a copy (`module_copy`) that later steps do not change."""
+        return self.policy if self.device.type == "cpu" else module_copy(self.policy, "cpu")
+
     def state(self) -> dict:
-        """Everything to resume exactly (a snapshot; safe for `torch.save`, weights_only loads)."""
+        """Everything to resume exactly (a snapshot of CPU tensors, whatever the learner's device;
+        safe for `torch.save`, weights_only loads; `load_state` puts them back on the device)."""
         return {
-            "model": {k: v.detach().clone() for k, v in self.policy.state_dict().items()},
-            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "model": {k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()},
+            "optimizer": _cpu_copy(self.optimizer.state_dict()),
             "scheduler": copy.deepcopy(self.scheduler.state_dict()),
             "step": self.step,
             "version": self.version,
@@ -316,6 +327,32 @@ class Learner:
         if rng["cuda"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(rng["cuda"])
         random.setstate(_as_python_rng_state(rng["python"]))
+
+
+def module_copy(model: torch.nn.Module, device: torch.device | str) -> torch.nn.Module:
+    """A deep copy of `model` with its parameters, buffers and other tensor attributes on `device`,
+    each copied there straight from the original (never a second copy on the original's device,
+    which a GPU may not hold); tied tensors stay tied and `requires_grad` stays as it was."""
+    tensors = [*model.parameters(), *model.buffers()]
+    tensors += [v for m in model.modules() for v in vars(m).values() if isinstance(v, torch.Tensor)]
+    memo = {}
+    for tensor in tensors:
+        if id(tensor) not in memo:
+            moved = tensor.detach().to(device, copy=True)
+            memo[id(tensor)] = (torch.nn.Parameter(moved, requires_grad=tensor.requires_grad)
+                                if isinstance(tensor, torch.nn.Parameter) else moved)
+    return copy.deepcopy(model, memo)
+
+
+def _cpu_copy(value):
+    """A deep copy of a state dict's nested dicts, lists and tuples with every tensor a CPU copy."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().to("cpu", copy=True)
+    if isinstance(value, dict):
+        return {k: _cpu_copy(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_cpu_copy(v) for v in value)
+    return copy.deepcopy(value)
 
 
 def _as_python_rng_state(state) -> tuple:
