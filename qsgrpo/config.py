@@ -65,6 +65,12 @@ class OptimConfig(_Section):
     clip_eps: float = Field(0.2, gt=0, lt=1, description="PPO clip range epsilon (SPEC 6).")
     beta: float = Field(0.001, ge=0, le=10, description="KL coefficient to the reference policy.")
     adv_eps: float = Field(1e-4, gt=0, le=1, description="Stability constant in the advantage denominator.")
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "auto", description="Where the learner keeps policy and reference: auto takes a CUDA GPU where the learner's "
+                            "process sees one (in a Ray job only with ray.learner_gpus > 0, the GPUs Ray gave it; "
+                            "a local job shares its GPU with its engine, which takes engine.gpu_memory_utilization "
+                            "of it), else the CPU. The learner trains in float32; what it hands out (state, "
+                            "log-probs, policy copies) is on the CPU.")
 
 
 class BufferConfig(_Section):
@@ -81,7 +87,7 @@ class RayConfig(_Section):
     cpus_per_actor: float = Field(1.0, ge=0, le=256, description="CPUs declared on each rollout actor.")
     gpus_per_actor: float = Field(0.0, ge=0, le=8, description="GPUs declared on each rollout actor.")
     learner_cpus: float = Field(1.0, ge=0, le=256, description="CPUs declared on the learner actor.")
-    learner_gpus: float = Field(0.0, ge=0, le=8, description="GPUs declared on the learner actor (its model stays on the CPU: deploy/README.md).")
+    learner_gpus: float = Field(0.0, ge=0, le=8, description="GPUs declared on the learner actor; with optim.device auto it trains on one of them.")
     max_actor_restarts: int = Field(3, ge=0, le=100, description="Restarts of a dead rollout actor before the job fails.")
 
 
@@ -150,6 +156,17 @@ class JobConfig(_Section):
         if policy is not None and policy.model_path is None and value.max_model_len > TOY_MAX_POSITIONS:
             raise ValueError(f"engine.max_model_len = {value.max_model_len} is beyond the toy policy's "
                              f"{TOY_MAX_POSITIONS} positions")
+        return value
+
+    @field_validator("ray")
+    @classmethod
+    def _ray_learner_declares_its_gpu(cls, value: RayConfig, info: ValidationInfo) -> RayConfig:
+        """A Ray learner actor that declares no GPU gets none it may take (Ray schedules GPUs by what
+        actors declare), so a CUDA learner there must declare one."""
+        optim = info.data.get("optim")
+        if optim is not None and optim.device == "cuda" and value.backend == "ray" and value.learner_gpus == 0:
+            raise ValueError("optim.device = 'cuda' in a Ray job needs ray.learner_gpus > 0 (the learner actor "
+                             "only takes the GPUs it declares)")
         return value
 
     @model_validator(mode="after")

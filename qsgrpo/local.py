@@ -81,15 +81,31 @@ def learner_settings(job: JobConfig):
                            adv_eps=o.adv_eps)
 
 
+def learner_device(job: JobConfig):
+    """The torch device `optim.device` picks in this process: "auto" is CUDA where torch sees a GPU
+    (in a Ray job only when the learner actor declares one, `ray.learner_gpus`), else the CPU."""
+    import torch
+
+    want = job.optim.device
+    if want == "auto":
+        wanted_gpu = job.ray.backend == "local" or job.ray.learner_gpus > 0
+        want = "cuda" if wanted_gpu and torch.cuda.is_available() else "cpu"
+    if want == "cuda" and not torch.cuda.is_available():
+        raise ValueError("optim.device is 'cuda' but the learner's process sees no CUDA GPU")
+    return torch.device(want)
+
+
 def build_learner(job: JobConfig, model_dir: str, tokenizer=None, processor=None):
-    """The job's learner: policy and frozen reference both from the SFT dir, its pad id (from
-    `tokenizer`, loaded from the dir when not given), and a VLM policy's processor (so the learner
-    sees the frames the engine sampled with; `processor`, where the caller has loaded it already,
-    else from the dir). The one-process backend and the Ray learner actor both build it here."""
+    """The job's learner: policy and frozen reference both from the SFT dir, on `learner_device`,
+    its pad id (from `tokenizer`, loaded from the dir when not given), and a VLM policy's processor
+    (so the learner sees the frames the engine sampled with; `processor`, where the caller has
+    loaded it already, else from the dir). The one-process backend and the Ray learner actor both
+    build it here."""
     from learner.learner import Learner
     from learner.model import load_policy, vlm_processor
     from policy.tokenizer import load_tokenizer, special_ids
 
+    device = learner_device(job)  # before the loads: a job that cannot have its GPU fails at once
     if processor is None:
         processor = vlm_processor(model_dir)
     if processor is None:
@@ -98,7 +114,8 @@ def build_learner(job: JobConfig, model_dir: str, tokenizer=None, processor=None
         pad = processor.tokenizer.pad_token_id
         if pad is None:
             raise ValueError(f"the tokenizer of {model_dir} has no pad token; the learner pads its rows with it")
-    return Learner(load_policy(model_dir), load_policy(model_dir), pad, learner_settings(job), processor=processor)
+    return Learner(load_policy(model_dir).to(device), load_policy(model_dir).to(device), pad, learner_settings(job),
+                   processor=processor)
 
 
 class LocalRollouts:

@@ -199,8 +199,9 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
 
 # What a resume may change: how many iterations the run has in all (the learning-rate schedule then
 # runs to the new end, `Learner.load_state`), whether and on what it evaluates, and where its
-# processes and buffer live. Everything else would train differently after the resume than before.
-RESUMABLE_CHANGES = ("iterations", "evaluate", "eval_samples", "buffer.url", "ray.")
+# processes, learner (a checkpoint holds CPU tensors whatever the device) and buffer live.
+# Everything else would train differently after the resume than before.
+RESUMABLE_CHANGES = ("iterations", "evaluate", "eval_samples", "buffer.url", "ray.", "optim.device")
 
 
 def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:

@@ -39,6 +39,7 @@ def _locs(reply) -> list[tuple]:
     ({"reward": "no_such_reward"}, ("body", "reward"), "value_error"),
     ({"policy": {"model_path": "models/sft"}}, ("body", "data"), "value_error"),  # no hard_split: failed at start
     ({"engine": {"max_model_len": 4096}}, ("body", "engine"), "value_error"),  # beyond the toy's 1024 positions
+    ({"optim": {"device": "cuda"}, "ray": {"backend": "ray"}}, ("body", "ray"), "value_error"),  # no learner GPU
 ])
 def test_malformed_config_is_422_naming_the_field(live, body, loc, kind):
     with live.client() as client:

@@ -1,0 +1,195 @@
+"""Where the learner lives (`optim.device`) and what it hands out: CPU tensors whatever its device.
+
+The CPU tests check the rules and the copies; the CUDA tests (marked `gpu`, skipped where torch sees
+no GPU) check that a learner on a GPU computes what the CPU learner computes and hands out CPU
+tensors only, so a driver without a GPU can hold its state and policy.
+"""
+import copy
+import io
+
+import pytest
+import torch
+from pydantic import ValidationError
+from transformers import LlamaConfig, LlamaForCausalLM
+
+from learner.learner import Learner, LearnerSettings, module_copy
+from qsgrpo.config import JobConfig
+from qsgrpo.local import build_learner, learner_device
+from qsgrpo.run import refuse_changed_resume
+from tests.learner.test_learner import PAD, groups_of, make_learner, run_iteration, same, weights
+
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+def tied_llama(seed: int = 0) -> LlamaForCausalLM:
+    torch.manual_seed(seed)
+    config = LlamaConfig(vocab_size=100, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                         num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=64,
+                         tie_word_embeddings=True, pad_token_id=PAD)
+    return LlamaForCausalLM(config)
+
+
+def tensors_of(model: torch.nn.Module) -> list[torch.Tensor]:
+    """Parameters, buffers and tensor attributes: everything `module_copy` has to place."""
+    return [*model.parameters(), *model.buffers(),
+            *(v for m in model.modules() for v in vars(m).values() if isinstance(v, torch.Tensor))]
+
+
+def every_tensor(value):
+    if isinstance(value, torch.Tensor):
+        yield value
+    elif isinstance(value, dict):
+        for v in value.values():
+            yield from every_tensor(v)
+    elif isinstance(value, (list, tuple)):
+        for v in value:
+            yield from every_tensor(v)
+
+
+def job(**sections) -> JobConfig:
+    return JobConfig.model_validate(sections)
+
+
+# --- which device --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sections, gpu, expected", [
+    ({}, False, "cpu"),
+    ({}, True, "cuda"),                                                           # local: the process's GPU
+    ({"ray": {"backend": "ray"}}, True, "cpu"),                                   # declares none: takes none
+    ({"ray": {"backend": "ray", "learner_gpus": 1}}, True, "cuda"),
+    ({"ray": {"backend": "ray", "learner_gpus": 0.5}}, True, "cuda"),
+    ({"ray": {"backend": "ray", "learner_gpus": 1}}, False, "cpu"),               # declared, none seen
+    ({"optim": {"device": "cpu"}}, True, "cpu"),
+    ({"optim": {"device": "cuda"}}, True, "cuda"),
+])
+def test_auto_takes_a_gpu_the_learner_may_use(monkeypatch, sections, gpu, expected):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: gpu)  # the rule, not a GPU, is under test
+    assert learner_device(job(**sections)) == torch.device(expected)
+
+
+def test_cuda_without_a_gpu_is_refused_before_the_policy_loads(monkeypatch, tmp_path):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="optim.device is 'cuda' but the learner's process sees no CUDA GPU"):
+        build_learner(job(optim={"device": "cuda"}), str(tmp_path / "no-policy-here"))
+
+
+def test_a_ray_cuda_learner_must_declare_its_gpu():
+    with pytest.raises(ValidationError, match=r"optim.device = 'cuda' in a Ray job needs ray.learner_gpus > 0") as err:
+        job(optim={"device": "cuda"}, ray={"backend": "ray"})
+    assert [e["loc"] for e in err.value.errors()] == [("ray",)]
+    assert job(optim={"device": "cuda"}, ray={"backend": "ray", "learner_gpus": 1}).optim.device == "cuda"
+    assert job(optim={"device": "cuda"}).optim.device == "cuda"  # a local job: checked where it starts
+
+
+def test_a_resume_may_move_the_learner(tmp_path):
+    """A checkpoint holds CPU tensors, so the same run resumes on another device."""
+    saved = tmp_path / "config.json"
+    saved.write_text(job(optim={"device": "cpu"}).model_dump_json())
+    refuse_changed_resume(job(optim={"device": "cuda"}), saved)
+    with pytest.raises(ValueError, match="optim.lr"):
+        refuse_changed_resume(job(optim={"device": "cuda", "lr": 1e-3}), saved)
+
+
+def test_policy_and_reference_must_share_a_device():
+    policy = tied_llama()
+    with pytest.raises(ValueError, match="the reference is on meta, the policy on cpu"):
+        Learner(policy, module_copy(policy, "meta"), PAD, LearnerSettings())
+
+
+# --- what leaves the learner ---------------------------------------------------------------------
+
+def test_module_copy_places_every_tensor_on_the_target_device():
+    """The meta device needs no memory: every tensor of the copy must be there, so none was copied on
+    the original's device on the way (a plain deepcopy would, then `.to` moves it)."""
+    model = tied_llama()
+    model.model.rotary_emb.cached = torch.ones(3)  # a tensor attribute that is neither parameter nor buffer
+    model.model.embed_tokens.weight.requires_grad_(False)
+    copied = module_copy(model, "meta")
+    assert all(t.device.type == "meta" for t in tensors_of(copied))
+    assert copied.lm_head.weight is copied.model.embed_tokens.weight  # still tied
+    assert copied.model.rotary_emb.cached.device.type == "meta"
+    assert not copied.model.embed_tokens.weight.requires_grad
+    assert all(p.requires_grad for n, p in copied.named_parameters() if "embed_tokens" not in n)
+    assert all(t.device.type == "cpu" for t in tensors_of(model))  # the original stays where it was
+
+
+def test_module_copy_to_the_cpu_is_an_equal_independent_model():
+    model = tied_llama()
+    copied = module_copy(model, "cpu")
+    assert same(weights(copied), weights(model))
+    assert not {t.untyped_storage().data_ptr() for t in tensors_of(copied)} & {
+        t.untyped_storage().data_ptr() for t in tensors_of(model)}
+    ids = torch.tensor([[5, 6, 7, 8]])
+    with torch.no_grad():
+        assert torch.equal(copied(ids).logits, model(ids).logits)
+        copied.model.embed_tokens.weight.add_(1.0)
+    assert torch.equal(copied.lm_head.weight, copied.model.embed_tokens.weight)
+    assert not torch.equal(copied.lm_head.weight, model.lm_head.weight)
+
+
+def test_a_cpu_learner_hands_out_its_own_policy_and_a_state_later_steps_do_not_change():
+    learner = make_learner(lr=5e-3)
+    assert learner.cpu_policy() is learner.policy
+    run_iteration(learner, groups_of(0))
+    state = learner.state()
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    live = {t.untyped_storage().data_ptr() for t in [*learner.policy.parameters(), *every_tensor(
+        learner.optimizer.state_dict())]}
+    assert not {t.untyped_storage().data_ptr() for t in every_tensor(state)} & live
+    run_iteration(learner, groups_of(1))
+    buf.seek(0)
+    saved = torch.load(buf, weights_only=True)
+    assert same(state["model"], saved["model"])
+    assert all(torch.equal(a, b) for a, b in zip(every_tensor(state["optimizer"]), every_tensor(saved["optimizer"])))
+
+
+# --- on a GPU ------------------------------------------------------------------------------------
+
+def _cuda_pair(**settings) -> tuple[Learner, Learner]:
+    cpu = make_learner(seed=0, **settings)
+    policy = copy.deepcopy(cpu.policy).cuda()
+    return cpu, Learner(policy, copy.deepcopy(policy), PAD, cpu.settings)
+
+
+@pytest.mark.gpu
+@cuda
+def test_a_cuda_learner_computes_what_the_cpu_learner_does():
+    cpu, gpu = _cuda_pair(lr=5e-3, updates_per_iteration=2)
+    assert gpu.device.type == "cuda"
+    for version in range(2):
+        groups = groups_of(version)
+        ref_cpu, ref_gpu = cpu.ref_logprobs(groups), gpu.ref_logprobs(groups)
+        for a, b in zip(ref_cpu, ref_gpu):
+            torch.testing.assert_close(b.cpu(), a, atol=1e-4, rtol=1e-4)
+        m_cpu, m_gpu = cpu.update(groups, None, ref_cpu), gpu.update(groups, None, ref_gpu)
+        assert m_gpu["steps_taken"] == m_cpu["steps_taken"] == 2
+        assert m_gpu["loss"] == pytest.approx(m_cpu["loss"], abs=1e-4)
+    # AdamW steps each weight by about lr * sign(gradient): where a gradient is within float noise of
+    # 0 the two devices may step it opposite ways, so a few weights may differ by up to 2 lr a step.
+    diffs = torch.cat([(weights(gpu.policy)[k].cpu() - v).abs().flatten() for k, v in weights(cpu.policy).items()])
+    assert float((diffs > 1e-4).float().mean()) < 1e-3
+    assert float(diffs.max()) <= 2 * 5e-3 * 4 + 1e-6  # 4 steps
+
+
+@pytest.mark.gpu
+@cuda
+def test_a_cuda_learner_hands_out_cpu_tensors_and_resumes_from_them():
+    _, gpu = _cuda_pair(lr=5e-3)
+    run_iteration(gpu, groups_of(0))
+    state = gpu.state()
+    assert all(t.device.type == "cpu" for t in every_tensor(state))
+    policy = gpu.cpu_policy()
+    assert all(t.device.type == "cpu" for t in tensors_of(policy))
+    assert same(weights(policy), {k: v.cpu() for k, v in weights(gpu.policy).items()})
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+
+    _, resumed = _cuda_pair(lr=5e-3)
+    resumed.load_state(torch.load(buf, weights_only=True))
+    assert all(s["exp_avg"].device.type == "cuda" for s in resumed.optimizer.state.values())
+    ma, mb = run_iteration(gpu, groups_of(1)), run_iteration(resumed, groups_of(1))
+    assert ma.keys() == mb.keys() and all(mb[k] == pytest.approx(ma[k], rel=1e-6, abs=1e-7) for k in ma)
+    for name, value in weights(gpu.policy).items():
+        torch.testing.assert_close(weights(resumed.policy)[name], value, atol=1e-6, rtol=1e-6)
