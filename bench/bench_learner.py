@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import (Run, Stopwatch, TimedEngine, format_table, machine_line, pinned_overrides,  # noqa: E402
-                          pinned_policy, ratio, set_threads, target, targets_table)
+                          pinned_policy, ratio, set_threads, synchronize, target, targets_table)
 
 PHASES = ("rollout", "engine", "scoring", "ref_logprobs", "forward_backward", "optimizer", "weight_push", "iteration")
 
@@ -81,7 +81,7 @@ def bare_forward_backward(model, groups, pad_id: int) -> None:
 
     model.zero_grad(set_to_none=True)
     for g in groups:
-        batch = collate([g.prompt_ids] * len(g.responses), g.responses, pad_id)
+        batch = collate([g.prompt_ids] * len(g.responses), g.responses, pad_id).to(model.device)
         logits = model(input_ids=batch.input_ids, attention_mask=batch.attention_mask).logits
         targets = batch.input_ids[:, 1:].masked_fill(batch.attention_mask[:, 1:] == 0, -100)
         loss = F.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(), targets.reshape(-1))
@@ -96,7 +96,7 @@ def bare_prompt_once(model, groups, pad_id: int) -> None:
 
     model.zero_grad(set_to_none=True)
     for g in groups:
-        values, mask = group_logprobs(model, collate_group(g.prompt_ids, g.responses, pad_id))
+        values, mask = group_logprobs(model, collate_group(g.prompt_ids, g.responses, pad_id).to(model.device))
         (-(values * mask).sum() / mask.sum() / len(groups)).backward()
     model.zero_grad(set_to_none=True)
 
@@ -157,26 +157,26 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
 
     groups = [replace(g, version=None) for g in groups]
     learner = build_learner(job, model_dir)
-    bare_model = load_policy(model_dir).train(False)
+    bare_model = load_policy(model_dir).to(learner.device).train(False)  # the same device as the learner's
+
+    def timed(fn) -> float:
+        synchronize()
+        started = time.perf_counter()
+        fn()
+        synchronize()
+        return time.perf_counter() - started
+
     logp_s, update_s, bare_s, once_s = [], [], [], []
     for _ in range(repeats):
-        started = time.perf_counter()
-        ref = learner.ref_logprobs(groups)
-        logp_s.append(time.perf_counter() - started)
-        started = time.perf_counter()
-        learner.update(groups, None, ref)
-        update_s.append(time.perf_counter() - started)
-        started = time.perf_counter()
-        for _ in range(job.optim.updates_per_iteration):  # as many passes as the update's steps
-            bare_forward_backward(bare_model, groups, pad_id)
-        bare_s.append(time.perf_counter() - started)
-        started = time.perf_counter()
-        for _ in range(job.optim.updates_per_iteration):
-            bare_prompt_once(bare_model, groups, pad_id)
-        once_s.append(time.perf_counter() - started)
+        ref = []
+        logp_s.append(timed(lambda: ref.extend(learner.ref_logprobs(groups))))
+        update_s.append(timed(lambda: learner.update(groups, None, ref)))
+        passes = range(job.optim.updates_per_iteration)  # as many passes as the update's steps
+        bare_s.append(timed(lambda: [bare_forward_backward(bare_model, groups, pad_id) for _ in passes]))
+        once_s.append(timed(lambda: [bare_prompt_once(bare_model, groups, pad_id) for _ in passes]))
     tokens = padded_tokens(groups)
     update, once = statistics.median(update_s), statistics.median(once_s)
-    return {"tokens_per_pass": tokens, "prompt_once_positions_per_pass": prompt_once_tokens(groups),
+    return {"device": str(learner.device), "tokens_per_pass": tokens, "prompt_once_positions_per_pass": prompt_once_tokens(groups),
             "groups": len(groups), "responses": sum(len(g.responses) for g in groups),
             **throughputs(tokens, statistics.median(logp_s), update, statistics.median(bare_s),
                           passes=job.optim.updates_per_iteration),

@@ -258,8 +258,17 @@ class TimedEngine:
         return self.engine.stats()
 
 
+def synchronize() -> None:
+    """Wait for the CUDA kernels queued so far (a no-op where torch has not started CUDA), so that a
+    timer read after it counts the work, not only its launch."""
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
 class Stopwatch:
-    """Accumulates the wall seconds of the calls it wraps: `timed = watch.wrap(fn)`."""
+    """Accumulates the wall seconds of the calls it wraps: `timed = watch.wrap(fn)`. CUDA work queued
+    before a call is waited for first and the call's own at its end (`synchronize`)."""
 
     def __init__(self):
         self.seconds = 0.0
@@ -271,10 +280,12 @@ class Stopwatch:
 
         @functools.wraps(fn)
         def timed(*args, **kwargs):
+            synchronize()
             started = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
+                synchronize()
                 self.seconds += time.perf_counter() - started
                 self.calls += 1
         return timed

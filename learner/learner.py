@@ -36,7 +36,8 @@ Contracts and settled points:
   reference is not in it (it is the SFT policy, rebuilt from its source on resume).
 - Device: the learner computes where its policy lives (`qsgrpo.local.build_learner` places policy
   and reference by `optim.device`); every batch goes there. What it returns for others to keep or
-  send, `state()` and `cpu_policy()`, is on the CPU, so a driver without a GPU can hold it.
+  send, `state()`, `cpu_policy()` and `export_weights()`, is on the CPU, so a driver without a GPU
+  can hold it; log-probs stay on the learner's device (they come back to it in `update`).
 The learner knows nothing about engines, buffers, search or rewards beyond the numbers in a group.
 """
 from __future__ import annotations
@@ -282,8 +283,9 @@ class Learner:
         return out
 
     def export_weights(self) -> dict[str, torch.Tensor]:
-        """A snapshot of the policy under HF names for the engines (later steps do not change it)."""
-        return {name: t.clone() for name, t in state_dict_for_engine(self.policy).items()}
+        """A snapshot of the policy under HF names for the engines (later steps do not change it), in
+        CPU memory: never a second copy of the weights on a GPU that an engine may share."""
+        return {name: t.detach().to("cpu", copy=True) for name, t in state_dict_for_engine(self.policy).items()}
 
     def cpu_policy(self) -> torch.nn.Module:
         """The policy as a CPU module (to save or send where there is no GPU): the policy itself when
@@ -324,8 +326,9 @@ class Learner:
         self.steps_skipped = int(state["steps_skipped"])
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
-        if rng["cuda"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(rng["cuda"])
+        if torch.cuda.is_available():  # the GPUs both processes see: a resume may see fewer or more
+            for index, generator in enumerate(rng["cuda"][:torch.cuda.device_count()]):
+                torch.cuda.set_rng_state(generator, index)
         random.setstate(_as_python_rng_state(rng["python"]))
 
 

@@ -69,8 +69,8 @@ class OptimConfig(_Section):
         "auto", description="Where the learner keeps policy and reference: auto takes a CUDA GPU where the learner's "
                             "process sees one (in a Ray job only with ray.learner_gpus > 0, the GPUs Ray gave it; "
                             "a local job shares its GPU with its engine, which takes engine.gpu_memory_utilization "
-                            "of it), else the CPU. The learner trains in float32; what it hands out (state, "
-                            "log-probs, policy copies) is on the CPU.")
+                            "of it), else the CPU. The learner trains in float32; its checkpoints and the weights "
+                            "it sends the engines are CPU copies.")
 
 
 class BufferConfig(_Section):

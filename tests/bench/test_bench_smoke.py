@@ -209,6 +209,24 @@ def test_padded_tokens_and_throughput_ratios():
     assert t2["learner_tokens_per_s"] == pytest.approx(2000 / 2.5) and t2["update_over_bare"] == pytest.approx(0.8)
 
 
+def test_the_learner_bench_runs_its_sides_on_the_learners_device(toy_cache):
+    """`side_by_side` on the tiny toy policy: the learner and the bare passes each run every round,
+    the bare model on the device the learner took (on a GPU machine, both on the GPU)."""
+    from learner.learner import TrainGroup
+    from policy.tokenizer import load_tokenizer, special_ids
+    from qsgrpo.config import load_config
+    from qsgrpo.local import learner_device
+
+    job = load_config(overrides={"policy.preset": "tiny", "policy.cache_dir": str(toy_cache)})
+    model_dir = toy_cache / "tiny" / "model"
+    groups = [TrainGroup([5, 6, 7], [[8, 9], [10]], [1.0, 0.0]), TrainGroup([5], [[11, 12, 13], [14]], [0.0, 2.0])]
+    r = bench_learner.side_by_side(job, str(model_dir), groups, special_ids(load_tokenizer(model_dir))["pad"], 2)
+    assert r["device"] == str(learner_device(job))
+    runs = r["logprob_runs_s"] + r["update_runs_s"] + r["bare_runs_s"] + r["bare_prompt_once_runs_s"]
+    assert len(runs) == 4 * 2 and all(t > 0 for t in runs)
+    assert r["tokens_per_pass"] == bench_learner.padded_tokens(groups)
+
+
 def test_the_vlm_learner_bench_runs_and_counts_the_frames_each_side_encodes(tmp_path, capsys, monkeypatch):
     """A tiny run end to end: 3 responses to 2 frames of 56 px (4 x 4 patches of 14 each, 4 tokens after
     the 2 x 2 merge); the padded sides encode the frames once per response, the learner once per group

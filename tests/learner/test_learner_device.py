@@ -96,6 +96,22 @@ def test_policy_and_reference_must_share_a_device():
         Learner(policy, module_copy(policy, "meta"), PAD, LearnerSettings())
 
 
+def test_a_resume_restores_the_generators_of_the_gpus_it_sees(monkeypatch):
+    """A state saved where 2 GPUs were visible resumes where 1 is (a Ray learner with learner_gpus = 1):
+    the seen GPU's generator is restored, and a CPU-saved state (no GPU generators) restores none."""
+    saved = make_learner().state()
+    restored = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda state, index: restored.append((state, index)))
+    two = torch.arange(4, dtype=torch.uint8), torch.arange(4, 8, dtype=torch.uint8)
+    make_learner().load_state({**saved, "rng": {**saved["rng"], "cuda": list(two)}})
+    assert len(restored) == 1 and restored[0][1] == 0 and torch.equal(restored[0][0], two[0])
+    restored.clear()
+    make_learner().load_state({**saved, "rng": {**saved["rng"], "cuda": []}})
+    assert restored == []
+
+
 # --- what leaves the learner ---------------------------------------------------------------------
 
 def test_module_copy_places_every_tensor_on_the_target_device():
@@ -179,6 +195,7 @@ def test_a_cuda_learner_hands_out_cpu_tensors_and_resumes_from_them():
     run_iteration(gpu, groups_of(0))
     state = gpu.state()
     assert all(t.device.type == "cpu" for t in every_tensor(state))
+    assert all(t.device.type == "cpu" for t in gpu.export_weights().values())
     policy = gpu.cpu_policy()
     assert all(t.device.type == "cpu" for t in tensors_of(policy))
     assert same(weights(policy), {k: v.cpu() for k, v in weights(gpu.policy).items()})
