@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import random
 import shutil
 import time
@@ -47,12 +48,16 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
     return built.model_dir, built.splits["train"].parent, built.manifest
 
 
-def refuse_unreadable_frames(samples: list[Sample], max_frames: int) -> list[str]:
+def refuse_unreadable_frames(samples: list[Sample], max_frames: int, threads: int | None = None) -> list[str]:
     """A VLM job checks its hard split's frames when it starts, not when a mini-batch first draws a
     sample (a resume would draw it again): ValueError naming the sample and the frame for more frames
     than the engine takes per prompt or one that does not open as an image. Returns a warning for
-    samples that carry no frames (the policy reads their prompt text only)."""
-    from PIL import Image
+    samples that carry no frames (the policy reads their prompt text only).
+
+    The frame counts are checked first, then every distinct frame file is decoded on `threads`
+    threads (default: the CPUs this process may use; PIL decodes without the GIL), and the first
+    unreadable frame in the split's order is named; a failure cancels the decodes not yet started."""
+    from concurrent.futures import ThreadPoolExecutor
 
     bare = 0
     for sample in samples:
@@ -61,16 +66,34 @@ def refuse_unreadable_frames(samples: list[Sample], max_frames: int) -> list[str
             raise ValueError(f"data.hard_split: sample {sample.sample_id} has {len(frames)} frames; the engine takes "
                              f"at most {max_frames} per prompt")
         bare += not frames
-        for frame in frames:
-            try:
-                with Image.open(frame) as image:
-                    image.load()  # decodes it, as the engine will (`verify` checks PNG only)
-            except Exception as exc:  # noqa: BLE001 - any unreadable file is the data's fault, named here
+    owners = {}  # frame -> the first sample that holds it
+    for sample in samples:
+        for frame in sample.input.frames:
+            owners.setdefault(frame, sample)
+    pool = ThreadPoolExecutor(max_workers=threads or len(os.sched_getaffinity(0)))
+    try:
+        for (frame, sample), error in zip(owners.items(), pool.map(_decode_error, owners)):
+            if error is not None:
                 raise ValueError(f"data.hard_split: sample {sample.sample_id}: frame {frame!r} is not a readable "
-                                 f"image ({exc.__class__.__name__}: {exc})") from None
+                                 f"image ({error})")
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     if not bare:
         return []
     return [f"{bare} of {len(samples)} hard samples carry no frames: the VLM policy reads their prompt text only"]
+
+
+def _decode_error(frame: str) -> str | None:
+    """Why `frame` does not decode as an image (decoded whole, as the engine will: `verify` checks
+    PNG only), or None."""
+    from PIL import Image
+
+    try:
+        with Image.open(frame) as image:
+            image.load()
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the data's fault, named by the caller
+        return f"{exc.__class__.__name__}: {exc}"
+    return None
 
 
 def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:

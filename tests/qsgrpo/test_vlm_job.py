@@ -7,6 +7,7 @@ every group has spread and every update moves the weights."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -114,6 +115,45 @@ def test_a_vlm_job_refuses_frames_it_cannot_read_at_its_start(vlm_policy, tmp_pa
     bare = dataclasses.replace(samples[2], input=dataclasses.replace(samples[2].input, frames=[]))
     assert refuse_unreadable_frames([samples[0], bare], 4) == [
         "1 of 2 hard samples carry no frames: the VLM policy reads their prompt text only"]
+
+
+def test_the_frame_check_names_the_first_unreadable_frame_and_stops_there(vlm_policy, tmp_path, monkeypatch):
+    """Frames decode on threads; the error still names the split's first unreadable frame, and the
+    decodes not yet started when it is found are cancelled, not run."""
+    import dataclasses
+
+    import qsgrpo.run
+    from qsgrpo.run import refuse_unreadable_frames
+
+    _, samples = vlm_policy
+    (tmp_path / "bad-1.png").write_bytes(b"not an image")
+    (tmp_path / "bad-2.png").write_bytes(b"not one either")
+    good = list(samples[0].input.frames)
+    rows = [good, [good[0], str(tmp_path / "bad-1.png")], good[1:], [str(tmp_path / "bad-2.png")]]
+    split = [dataclasses.replace(samples[i % 3], sample_id=f"s{i}", input=dataclasses.replace(
+        samples[i % 3].input, frames=row)) for i, row in enumerate(rows)]
+    for threads in (1, 4):
+        with pytest.raises(ValueError, match=r"sample s1: frame .*bad-1.png.* is not a readable image"):
+            refuse_unreadable_frames(split, 4, threads=threads)
+
+    decoded = []
+    real = qsgrpo.run._decode_error
+
+    def counted(frame):
+        decoded.append(frame)
+        return real(frame)
+
+    monkeypatch.setattr(qsgrpo.run, "_decode_error", counted)
+    many = [dataclasses.replace(split[1], sample_id="first", input=dataclasses.replace(
+        split[1].input, frames=[str(tmp_path / "bad-1.png")]))]
+    for i in range(30):
+        copy = tmp_path / f"good-{i}.png"
+        copy.write_bytes(Path(good[0]).read_bytes())
+        many.append(dataclasses.replace(split[0], sample_id=f"g{i}", input=dataclasses.replace(
+            split[0].input, frames=[str(copy)])))
+    with pytest.raises(ValueError, match="sample first: frame"):
+        refuse_unreadable_frames(many, 4, threads=1)
+    assert len(decoded) < 10  # of 31: the rest were cancelled
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the CPU install's refusal")
