@@ -171,7 +171,7 @@ def group_logprobs(model: torch.nn.Module, batch: GroupBatch,
     """
     if not shares_prompts(model.config):
         raise ValueError(f"rope_type {_rope_type(model.config)!r} scales positions by the length of each call; "
-                         "run the padded rows (collate, continuation_logprobs)")
+                         "run the padded rows (collate or collate_vlm, continuation_logprobs)")
     body, head = model.base_model, model.get_output_embeddings()
     size, width = batch.input_ids.shape
     prefix_kwargs, positions = dict(batch.prefix_inputs), {}
@@ -311,8 +311,9 @@ def collate_vlm(processor, prefixes: Sequence[Sequence[int]], continuations: Seq
     as the actor sends it to vLLM. A Qwen-VL processor (its image processor has a `merge_size`) needs
     only its image processor: each placeholder becomes `t*h*w / merge_size**2` copies, and
     `mm_token_type_ids` (1 on image tokens) lets the model build its multimodal RoPE positions. Any
-    other processor expands a placeholder into what it makes of its own image token with that one
-    frame (`processor(text=[image_token], images=[[frame]])`), the expansion vLLM applies too.
+    other processor expands a placeholder into what it makes of its own image token with a frame of
+    that size (`processor(text=[image_token], images=[[frame]])`, once per distinct size: the
+    expansion depends on the size, not the pixels), the expansion vLLM applies too.
     """
     expanded, vision = _expand_frames(processor, prefixes, continuations, images)
     batch = collate(expanded, continuations, pad_id)
@@ -360,8 +361,13 @@ def _expand_frames(processor, prefixes: Sequence[Sequence[int]], continuations: 
     else:
         vision = processor.image_processor(images=[[opened[p] for p in row] for row in images if row],
                                            return_tensors="pt")
-        per_frame = {p: _frame_tokens(processor, frame) for p, frame in opened.items()}
-        spans = [per_frame[p] for row in images for p in row]
+        # a frame's expansion follows from its size alone (the tiles and tokens its resize gives), so
+        # each distinct size goes through the processor once more, not every frame
+        by_size = {}
+        for frame in opened.values():
+            if frame.size not in by_size:
+                by_size[frame.size] = _frame_tokens(processor, frame)
+        spans = [by_size[opened[p].size] for row in images for p in row]
     spans_iter = iter(spans)
     expanded = [[u for t in prefix for u in (next(spans_iter) if t == image_token_id else [t])] for prefix in prefixes]
     return expanded, dict(vision)

@@ -170,3 +170,36 @@ def test_an_iteration_processes_a_groups_frames_once_and_keeps_nothing_after_the
         assert torch.equal(a, b), name
     vlm.ref_logprobs([group])
     assert len(calls) == 5  # nothing was kept past the update
+
+
+def test_a_frame_expands_by_its_size_with_one_processor_call_per_size(vlm_policy, tmp_path, monkeypatch):
+    """Idefics3 with image splitting: a frame's tokens depend on its size (the tiles it is cut into).
+    The expansion runs the processor once per distinct size, not once per frame, and every frame
+    gets what the processor makes of that frame alone."""
+    import numpy as np
+    from PIL import Image
+    from transformers import AutoTokenizer
+    from transformers.models.idefics3 import Idefics3Processor
+    from transformers.models.idefics3.image_processing_pil_idefics3 import Idefics3ImageProcessorPil
+
+    import learner.model
+    from learner.model import collate_vlm_group
+
+    model_dir, _ = vlm_policy
+    splitting = Idefics3ImageProcessorPil(size={"longest_edge": 112}, max_image_size={"longest_edge": 56},
+                                          do_image_splitting=True)
+    idefics = Idefics3Processor(image_processor=splitting, tokenizer=AutoTokenizer.from_pretrained(model_dir),
+                                image_seq_len=4)
+    rng = np.random.default_rng(0)
+    frames = []
+    for i, (h, w) in enumerate([(56, 84), (20, 200), (56, 84), (20, 200)]):  # two sizes, four different frames
+        frames.append(str(tmp_path / f"frame{i}.png"))
+        Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(frames[-1])
+    alone = [learner.model._frame_tokens(idefics, Image.open(f).convert("RGB")) for f in frames]
+    assert len(alone[0]) != len(alone[1])  # the sizes expand differently
+    real, sizes = learner.model._frame_tokens, []
+    monkeypatch.setattr(learner.model, "_frame_tokens", lambda p, frame: sizes.append(frame.size) or real(p, frame))
+    image = idefics.image_token_id
+    batch = collate_vlm_group(idefics, [5, image, 6, image, image, 7, image], [[8, 9]], frames, pad_id=0)
+    assert batch.prefix_ids[0].tolist() == [5, *alone[0], 6, *alone[1], *alone[2], 7, *alone[3]]
+    assert sorted(sizes) == [(84, 56), (200, 20)]
