@@ -136,8 +136,9 @@ class Learner:
         self.pad_id = pad_id
         self.share_prompts = shares_prompts(policy.config)  # else every pass runs the padded rows
         self.device = next(policy.parameters()).device
-        if next(reference.parameters()).device != self.device:
-            raise ValueError(f"the reference is on {next(reference.parameters()).device}, the policy on {self.device}")
+        reference_device = next(reference.parameters()).device
+        if reference_device != self.device:
+            raise ValueError(f"the reference is on {reference_device}, the policy on {self.device}")
         self.params = [p for p in self.policy.parameters()]
         self.optimizer = torch.optim.AdamW(self.params, lr=s.lr, betas=s.betas, weight_decay=s.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -285,7 +286,7 @@ class Learner:
     def export_weights(self) -> dict[str, torch.Tensor]:
         """A snapshot of the policy under HF names for the engines (later steps do not change it), in
         CPU memory: never a second copy of the weights on a GPU that an engine may share."""
-        return {name: t.detach().to("cpu", copy=True) for name, t in state_dict_for_engine(self.policy).items()}
+        return _cpu_copy(state_dict_for_engine(self.policy))
 
     def cpu_policy(self) -> torch.nn.Module:
         """The policy as a CPU module (to save or send where there is no GPU): the policy itself when
@@ -296,7 +297,7 @@ class Learner:
         """Everything to resume exactly (a snapshot of CPU tensors, whatever the learner's device;
         safe for `torch.save`, weights_only loads; `load_state` puts them back on the device)."""
         return {
-            "model": {k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()},
+            "model": _cpu_copy(self.policy.state_dict()),
             "optimizer": _cpu_copy(self.optimizer.state_dict()),
             "scheduler": copy.deepcopy(self.scheduler.state_dict()),
             "step": self.step,

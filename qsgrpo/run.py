@@ -59,16 +59,14 @@ def refuse_unreadable_frames(samples: list[Sample], max_frames: int, threads: in
     unreadable frame in the split's order is named; a failure cancels the decodes not yet started."""
     from concurrent.futures import ThreadPoolExecutor
 
-    bare = 0
+    bare, owners = 0, {}  # owners: frame -> the first sample that holds it
     for sample in samples:
         frames = sample.input.frames
         if len(frames) > max_frames:
             raise ValueError(f"data.hard_split: sample {sample.sample_id} has {len(frames)} frames; the engine takes "
                              f"at most {max_frames} per prompt")
         bare += not frames
-    owners = {}  # frame -> the first sample that holds it
-    for sample in samples:
-        for frame in sample.input.frames:
+        for frame in frames:
             owners.setdefault(frame, sample)
     pool = ThreadPoolExecutor(max_workers=threads or len(os.sched_getaffinity(0)))
     try:

@@ -10,23 +10,14 @@ import io
 import pytest
 import torch
 from pydantic import ValidationError
-from transformers import LlamaConfig, LlamaForCausalLM
 
 from learner.learner import Learner, LearnerSettings, module_copy
 from qsgrpo.config import JobConfig
 from qsgrpo.local import build_learner, learner_device
 from qsgrpo.run import refuse_changed_resume
-from tests.learner.test_learner import PAD, groups_of, make_learner, run_iteration, same, weights
+from tests.learner.test_learner import PAD, groups_of, make_learner, run_iteration, same, tiny_llama, weights
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-
-
-def tied_llama(seed: int = 0) -> LlamaForCausalLM:
-    torch.manual_seed(seed)
-    config = LlamaConfig(vocab_size=100, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
-                         num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=64,
-                         tie_word_embeddings=True, pad_token_id=PAD)
-    return LlamaForCausalLM(config)
 
 
 def tensors_of(model: torch.nn.Module) -> list[torch.Tensor]:
@@ -91,7 +82,7 @@ def test_a_resume_may_move_the_learner(tmp_path):
 
 
 def test_policy_and_reference_must_share_a_device():
-    policy = tied_llama()
+    policy = tiny_llama(0, tied=True)
     with pytest.raises(ValueError, match="the reference is on meta, the policy on cpu"):
         Learner(policy, module_copy(policy, "meta"), PAD, LearnerSettings())
 
@@ -117,7 +108,7 @@ def test_a_resume_restores_the_generators_of_the_gpus_it_sees(monkeypatch):
 def test_module_copy_places_every_tensor_on_the_target_device():
     """The meta device needs no memory: every tensor of the copy must be there, so none was copied on
     the original's device on the way (a plain deepcopy would, then `.to` moves it)."""
-    model = tied_llama()
+    model = tiny_llama(0, tied=True)
     model.model.rotary_emb.cached = torch.ones(3)  # a tensor attribute that is neither parameter nor buffer
     model.model.embed_tokens.weight.requires_grad_(False)
     copied = module_copy(model, "meta")
@@ -130,7 +121,7 @@ def test_module_copy_places_every_tensor_on_the_target_device():
 
 
 def test_module_copy_to_the_cpu_is_an_equal_independent_model():
-    model = tied_llama()
+    model = tiny_llama(0, tied=True)
     copied = module_copy(model, "cpu")
     assert same(weights(copied), weights(model))
     assert not {t.untyped_storage().data_ptr() for t in tensors_of(copied)} & {
