@@ -37,7 +37,8 @@ Contracts and settled points:
 - Device: the learner computes where its policy lives (`qsgrpo.local.build_learner` places policy
   and reference by `optim.device`); every batch goes there. What it returns for others to keep or
   send, `state()`, `cpu_policy()` and `export_weights()`, is on the CPU, so a driver without a GPU
-  can hold it; log-probs stay on the learner's device (they come back to it in `update`).
+  can hold it; log-probs stay on the learner's device (they come back to it in `update`), and a GPU
+  learner returns them once its kernels have finished, so the loop's phase timers split truly.
 The learner knows nothing about engines, buffers, search or rewards beyond the numbers in a group.
 """
 from __future__ import annotations
@@ -185,7 +186,12 @@ class Learner:
 
     @torch.no_grad()
     def _teacher_forced(self, model: torch.nn.Module, groups: Sequence[TrainGroup]) -> list[torch.Tensor]:
-        return [self._logprobs(model, batch)[0] for batch in self._batches(groups, keep=True)]
+        """Returns once the values exist: on a GPU the kernels are waited for, so the time of this
+        pass is counted here and not in whatever reads the tensors next (the loop's phase timers)."""
+        out = [self._logprobs(model, batch)[0] for batch in self._batches(groups, keep=True)]
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return out
 
     def old_logprobs(self, groups: Sequence[TrainGroup]) -> list[torch.Tensor]:
         """Per group (G, T) token log-probs under the current policy (pi_old before update)."""

@@ -181,6 +181,19 @@ def test_a_cuda_learner_computes_what_the_cpu_learner_does():
 
 @pytest.mark.gpu
 @cuda
+def test_a_cuda_learners_log_probs_exist_when_they_are_returned(monkeypatch):
+    """The loop times the reference pass by when `ref_logprobs` returns: a GPU learner waits for its
+    kernels there, so that time is not counted in the update that reads them next."""
+    _, gpu = _cuda_pair(lr=5e-3)
+    waited, real = [], torch.cuda.synchronize
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: (waited.append(device), real(device)))
+    gpu.ref_logprobs(groups_of(0))
+    assert waited == [gpu.device]
+    assert torch.cuda.current_stream(gpu.device).query()  # nothing queued is left to run
+
+
+@pytest.mark.gpu
+@cuda
 def test_a_cuda_learner_hands_out_cpu_tensors_and_resumes_from_them():
     _, gpu = _cuda_pair(lr=5e-3)
     run_iteration(gpu, groups_of(0))
