@@ -39,18 +39,19 @@ class BufferEntry:
 
     @classmethod
     def from_json(cls, text: str | bytes) -> "BufferEntry":
-        """Parse and type-check a stored value; raises ValueError on anything malformed."""
-        data = json.loads(text)
+        """Parse and type-check a stored value; raises ValueError, naming the field, on anything
+        malformed (not JSON, a missing or extra field, a value of another type: nothing is coerced,
+        so a stored "2.1" is not a reward and 1.7 is not a token id)."""
+        data = json.loads(text)  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         if not isinstance(data, dict) or set(data) != set(cls.__dataclass_fields__):
             raise ValueError(f"not a BufferEntry: {text!r:.200}")
-        entry = cls(
-            sample_id=str(data["sample_id"]),
-            text=str(data["text"]),
-            token_ids=[int(t) for t in data["token_ids"]],
-            reward=float(data["reward"]),
-            version=int(data["version"]),
-            created_at=float(data["created_at"]),
-        )
+        for name, kind in (("sample_id", str), ("text", str), ("token_ids", list), ("reward", (int, float)),
+                           ("version", int), ("created_at", (int, float))):
+            value = data[name]
+            if not isinstance(value, kind) or isinstance(value, bool):
+                raise ValueError(f"BufferEntry {data['sample_id']!r:.80}: {name} is {value!r:.80}, "
+                                 f"not {getattr(kind, '__name__', 'a number')}")
+        entry = cls(**{**data, "reward": float(data["reward"]), "created_at": float(data["created_at"])})
         entry.validate()
         return entry
 
@@ -105,8 +106,9 @@ class HighQualityBuffer(abc.ABC):
     def offer(self, entry: BufferEntry) -> bool:
         """Atomic compare-and-set; True iff the entry was stored (see the module docstring).
 
-        An entry with a non-finite reward is rejected (False), never stored; a malformed one
-        (empty sample_id, non-int token ids) raises ValueError.
+        An entry with a non-finite reward is rejected (False), never stored, as is any entry whose
+        reward is under the threshold; a malformed one that clears it (empty sample_id, non-int
+        token ids) raises ValueError.
         """
 
     def offer_many(self, entries: Sequence[BufferEntry]) -> list[bool]:

@@ -280,6 +280,19 @@ def test_redis_retries_are_bounded(redis_launcher):
     assert 0.05 + 0.1 + 0.1 <= elapsed < 3.0  # three sleeps, then the error surfaces
 
 
+@pytest.mark.parametrize("field, value", [
+    ("token_ids", None), ("token_ids", "12"), ("token_ids", [1.7]), ("token_ids", [True]),
+    ("version", None), ("version", 1.0), ("version", True), ("reward", "2.1"), ("reward", None),
+    ("reward", False), ("sample_id", 5), ("text", None), ("created_at", "now"),
+])
+def test_a_stored_value_of_another_type_is_a_value_error_naming_its_field(field, value):
+    """Every read (memory, Redis, the Ray buffer actor, a checkpoint) parses with `from_json`: a
+    value written by something else is refused as malformed, never coerced into an entry."""
+    data = {**json.loads(entry().to_json()), field: value}
+    with pytest.raises(ValueError, match=field):
+        BufferEntry.from_json(json.dumps(data))
+
+
 def test_entry_json_is_strict():
     e = entry()
     assert BufferEntry.from_json(e.to_json()) == e
