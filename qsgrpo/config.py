@@ -89,6 +89,12 @@ class RayConfig(_Section):
     learner_cpus: float = Field(1.0, ge=0, le=256, description="CPUs declared on the learner actor.")
     learner_gpus: float = Field(0.0, ge=0, le=8, description="GPUs declared on the learner actor; with optim.device auto it trains on one of them.")
     max_actor_restarts: int = Field(3, ge=0, le=100, description="Restarts of a dead rollout actor before the job fails.")
+    placement_strategy: Literal["PACK", "STRICT_PACK", "SPREAD", "STRICT_SPREAD"] = Field(
+        "PACK", description="Ray placement-group strategy of the job's learner and rollout actors, which are "
+                            "gang-scheduled: all of them are placed, or none.")
+    placement_timeout_s: float = Field(
+        300.0, gt=0, le=86_400, description="Seconds the job waits for the cluster to place all its actors before it "
+                                            "fails, naming what it asked for and what the cluster has.")
 
 
 class EngineSettings(_Section):

@@ -270,31 +270,42 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
     (out / "config.json").write_text(job.model_dump_json(indent=2))
 
     p = prepare_job(job, progress)
-    data_dir, tokenizer, engine, hard, rollouts, learner = p.data_dir, p.tokenizer, p.engine, p.hard, p.rollouts, p.learner
-    # An in-process buffer dies with the job, so its checkpoints hold its entries; Redis keeps its own.
-    snapshot = rollouts.buffer if job.buffer.backend == "memory" else None
-    start = resume_step(job, learner, snapshot) if resume else 0
-    if start:
-        rollouts.push_weights(learner.export_weights(), learner.version)
-    elif rollouts.buffer is not None and not resume:
-        rollouts.buffer.clear()  # a fresh job starts with B(xi) empty for every sample (Algorithm 1)
-    # A resume keeps the Redis entries found so far, also one from before the first checkpoint.
-    evaluations = {}
-    if evaluates(job, data_dir) and start == 0:
-        evaluations["before"] = evaluate_sets(job, engine, tokenizer, data_dir, "before")
+    try:
+        data_dir, tokenizer, engine, hard, rollouts, learner = p.data_dir, p.tokenizer, p.engine, p.hard, p.rollouts, p.learner
+        # An in-process buffer dies with the job, so its checkpoints hold its entries; Redis keeps its own.
+        snapshot = rollouts.buffer if job.buffer.backend == "memory" else None
+        start = resume_step(job, learner, snapshot) if resume else 0
+        if start:
+            rollouts.push_weights(learner.export_weights(), learner.version)
+        elif rollouts.buffer is not None and not resume:
+            rollouts.buffer.clear()  # a fresh job starts with B(xi) empty for every sample (Algorithm 1)
+        # A resume keeps the Redis entries found so far, also one from before the first checkpoint.
+        evaluations = {}
+        if evaluates(job, data_dir) and start == 0:
+            evaluations["before"] = evaluate_sets(job, engine, tokenizer, data_dir, "before")
 
-    callback = _with_progress(on_iteration, job, start) if progress else on_iteration
-    result = train(job, rollouts, learner, hard, tokenizer, start=start, on_iteration=callback, should_stop=should_stop,
-                   snapshot_buffer=snapshot, processor=p.processor)
-    if evaluates(job, data_dir) and result["state"] == "succeeded":
-        if job.ray.backend == "ray":  # the driver's engine evaluates; it needs the final weights too
-            engine.load_weights(_fetch(learner.export_weights()), learner.version)
-        evaluations["after"] = evaluate_sets(job, engine, tokenizer, data_dir, "after")
-    summary = {**result, "job": job.name, "mode": job.mode, "hard_samples": len(hard), "resumed_from": start,
-               "buffer_size": rollouts.buffer_size(), "seconds": time.time() - started, "evaluation": evaluations,
-               "warnings": p.warnings}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+        callback = _with_progress(on_iteration, job, start) if progress else on_iteration
+        result = train(job, rollouts, learner, hard, tokenizer, start=start, on_iteration=callback, should_stop=should_stop,
+                       snapshot_buffer=snapshot, processor=p.processor)
+        if evaluates(job, data_dir) and result["state"] == "succeeded":
+            if job.ray.backend == "ray":  # the driver's engine evaluates; it needs the final weights too
+                engine.load_weights(_fetch(learner.export_weights()), learner.version)
+            evaluations["after"] = evaluate_sets(job, engine, tokenizer, data_dir, "after")
+        summary = {**result, "job": job.name, "mode": job.mode, "hard_samples": len(hard), "resumed_from": start,
+                   "buffer_size": rollouts.buffer_size(), "seconds": time.time() - started, "evaluation": evaluations,
+                   "warnings": p.warnings}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+    finally:
+        release_backend(p.rollouts)
+
+
+def release_backend(rollouts) -> None:
+    """A Ray job's actors and their placement group go when its run ends (else when its driver
+    exits); a driver that runs another job next (tests, a notebook) gets the resources back."""
+    placement = getattr(rollouts, "placement", None)
+    if placement is not None:
+        placement.remove()
 
 
 @dataclass
@@ -351,14 +362,22 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer, processor=
     it does neither, `driver_needs_engine`); the rollout actors own their engines
     (services/ray_backend.py). The learner actor is submitted first and awaited last, so that it
     starts while the rollout actors do (measured for the tiny policy with two rollout actors on two
-    cores: 30 s from submission to all ready, against 41 s one after the other)."""
+    cores: 30 s from submission to all ready, against 41 s one after the other). Both go into the
+    job's placement group, reserved before either is submitted (`services.ray_backend.JobPlacement`);
+    `release_backend` removes it when the run ends."""
     if job.ray.backend == "ray":
-        from services.ray_backend import RayLearner, RayRollouts, ensure_ray
+        from services.ray_backend import JobPlacement, RayLearner, RayRollouts, ensure_ray
 
         ensure_ray(job)
-        learner = RayLearner(job, str(model_dir))
-        rollouts = RayRollouts(job, str(model_dir))
-        learner.ready()
+        placement = JobPlacement(job, job.name)  # gang-scheduled: every actor's resources, or none
+        try:
+            placement.wait()
+            learner = RayLearner(job, str(model_dir), placement=placement)
+            rollouts = RayRollouts(job, str(model_dir), placement=placement)
+            learner.ready()
+        except BaseException:
+            placement.remove()
+            raise
         return rollouts, learner
     from actor.worker import RolloutWorker
 

@@ -15,7 +15,8 @@ job its own namespace, `qsgrpo-<job id>`):
   Its contents die with it (it is not restarted): "memory" means nothing survives. With backend
   "redis" each rollout actor opens its own `RedisBuffer` on the job's namespace instead.
 Resources and restart policy come from `JobConfig.ray` in `rollout_options`/`learner_options` and
-nowhere else.
+nowhere else; a job's learner and rollout actors are gang-scheduled in one placement group
+(`JobPlacement`, made by `qsgrpo.run.build_backend`).
 
 Contracts:
 - Weights go through the object store once per version, as `services.wire.WireWeights` (numpy
@@ -95,6 +96,70 @@ def learner_options(job: JobConfig, prefix: str) -> dict[str, Any]:
 
 def buffer_options(prefix: str) -> dict[str, Any]:
     return {"name": f"{prefix}-buffer", "num_cpus": 0, "max_restarts": 0}
+
+
+class PlacementTimeout(RuntimeError):
+    """The cluster did not place all of a job's actors within `ray.placement_timeout_s`."""
+
+
+def _cpus_gpus(resources: dict) -> dict[str, float]:
+    return {k: resources.get(k, 0.0) for k in ("CPU", "GPU")}
+
+
+def _bundle(cpus: float, gpus: float) -> dict[str, float]:
+    return {k: v for k, v in (("CPU", cpus), ("GPU", gpus)) if v > 0}
+
+
+class JobPlacement:
+    """One placement group for a job's learner and rollout actors, so that the job is gang-scheduled:
+    the cluster reserves every actor's resources at once, or the job waits, then fails after
+    `ray.placement_timeout_s` naming its bundles and the cluster's resources. Without it two jobs
+    on a full cluster could each hold part of what they need and wait for the rest forever.
+
+    Bundle 0 is the learner's, bundle 1 + i rollout actor i's (`ray.learner_cpus/gpus`,
+    `ray.cpus_per_actor/gpus_per_actor`; an actor that declares no resources gets no bundle and is
+    placed as before). A restarted or re-created rollout actor goes back into its own bundle. The
+    group belongs to the driver: Ray removes it (and the actors in it) when the driver exits;
+    `remove()` does so at once (a driver that runs several jobs in one process)."""
+
+    def __init__(self, job: JobConfig, prefix: str):
+        from ray.util import placement_group
+
+        r = job.ray
+        wanted = [_bundle(r.learner_cpus, r.learner_gpus)] + [_bundle(r.cpus_per_actor, r.gpus_per_actor)] * r.rollout_actors
+        self.bundles = [b for b in wanted if b]
+        slots = iter(range(len(self.bundles)))
+        self._slot = [next(slots) if b else None for b in wanted]  # role index -> bundle index
+        self.timeout_s, self.strategy = r.placement_timeout_s, r.placement_strategy
+        self.group = placement_group(self.bundles, strategy=self.strategy, name=f"{prefix}-placement") \
+            if self.bundles else None
+
+    def wait(self) -> None:
+        """Return once every bundle is reserved; else remove the group and raise PlacementTimeout."""
+        if self.group is None or self.group.wait(self.timeout_s):
+            return
+        self.remove()
+        raise PlacementTimeout(
+            f"the Ray cluster did not place this job's actors within ray.placement_timeout_s={self.timeout_s:g} s: "
+            f"asked for {len(self.bundles)} bundles {self.bundles} ({self.strategy}), the cluster has "
+            f"{_cpus_gpus(ray.cluster_resources())} ({_cpus_gpus(ray.available_resources())} free); lower ray.rollout_actors, "
+            "ray.cpus_per_actor / gpus_per_actor or ray.learner_cpus / learner_gpus, or add nodes")
+
+    def options(self, role: int) -> dict[str, Any]:
+        """Scheduling options of role 0 (the learner) or 1 + i (rollout actor i)."""
+        slot = self._slot[role] if self.group is not None else None
+        if slot is None:
+            return {}
+        from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+        return {"scheduling_strategy": PlacementGroupSchedulingStrategy(self.group, placement_group_bundle_index=slot)}
+
+    def remove(self) -> None:
+        if self.group is not None:
+            from ray.util import remove_placement_group
+
+            remove_placement_group(self.group)
+            self.group = None
 
 
 def shard_bounds(n: int, parts: int) -> list[tuple[int, int]]:
@@ -261,9 +326,11 @@ class RolloutActor:
         self.seed = job.seed
 
     def ready(self) -> dict[str, Any]:
-        """Identity of this incarnation: pid, Ray actor id and the policy version it holds."""
-        return {"pid": os.getpid(), "actor_id": ray.get_runtime_context().get_actor_id(),
-                "version": self.worker.version}
+        """Identity of this incarnation: pid, Ray actor id, placement group id (None outside one) and
+        the policy version it holds."""
+        context = ray.get_runtime_context()
+        return {"pid": os.getpid(), "actor_id": context.get_actor_id(),
+                "placement_group": context.get_placement_group_id(), "version": self.worker.version}
 
     def load_weights(self, weights: WireWeights | dict, version: int) -> int:
         self.worker.load_weights(from_wire(weights), version)
@@ -282,10 +349,12 @@ class RolloutActor:
 class RayRollouts:
     """`qsgrpo.loop.Rollouts` over `job.ray.rollout_actors` rollout actors; see the module docstring."""
 
-    def __init__(self, job: JobConfig, model_dir: str, prefix: str | None = None):
+    def __init__(self, job: JobConfig, model_dir: str, prefix: str | None = None,
+                 placement: JobPlacement | None = None):
         _require_ray()
         self.job, self.model_dir = job, str(model_dir)
         self.prefix = prefix or job.name
+        self.placement = placement
         self.buffer = shared_buffer(job, self.prefix)
         self._buffer_actor = buffer_options(self.prefix)["name"] if isinstance(self.buffer, ActorBuffer) else None
         self.actors = [self._spawn(i) for i in range(job.ray.rollout_actors)]
@@ -295,7 +364,8 @@ class RayRollouts:
         self._tokens = 0
 
     def _spawn(self, index: int):
-        return RolloutActor.options(**rollout_options(self.job, self.prefix, index)).remote(
+        placed = {} if self.placement is None else self.placement.options(1 + index)
+        return RolloutActor.options(**rollout_options(self.job, self.prefix, index), **placed).remote(
             self.job, self.model_dir, self._buffer_actor)
 
     # ------------------------------------------------------------------ the Rollouts protocol
@@ -463,9 +533,11 @@ class RayLearner:
     what its constructor raised. `version` calls `ready()` the first time it is read.
     """
 
-    def __init__(self, job: JobConfig, model_dir: str, prefix: str | None = None):
+    def __init__(self, job: JobConfig, model_dir: str, prefix: str | None = None,
+                 placement: JobPlacement | None = None):
         _require_ray()
-        self.actor = LearnerActor.options(**learner_options(job, prefix or job.name)).remote(job, str(model_dir))
+        placed = {} if placement is None else placement.options(0)
+        self.actor = LearnerActor.options(**learner_options(job, prefix or job.name), **placed).remote(job, str(model_dir))
         self._started = self.actor.version.remote()
         self._version: int | None = None
 

@@ -16,7 +16,9 @@ Checked: the same reward means per iteration, and the checkpoint weights at step
 weights equal to the straight run's, tensor for tensor; the training moved them (not a no-op
 update: max |change| from the SFT policy above 1e-4 at both steps); the buffer held entries at the
 stop, still holds them (same or better) at the end, and the resumed iterations read them (buffer
-hits); the metrics series is 1..4 once each and counts one actor retry, in iteration 4.
+hits); the metrics series is 1..4 once each and counts one actor retry, in iteration 4. Placement:
+every run's rollout actors run in its one placement group (`services.ray_backend.JobPlacement`),
+the restarted actor in it too, and the group is removed when the run returns.
 Measured: without the per-shard seeds (`shard_seed`) the reward means already differ in
 iteration 3, the first after the resume.
 Why it holds: the mini-batch of an iteration depends on (seed, iteration) (qsgrpo.loop.minibatch),
@@ -76,6 +78,23 @@ def kill_job_actors(name: str, timeout_s: float = 60.0) -> None:
         time.sleep(0.1)
 
 
+def placement_states(name: str) -> list[str]:
+    from ray.util import placement_group_table
+
+    return [g["state"] for g in placement_group_table().values() if g["name"] == f"{name}-placement"]
+
+
+def groups_of(name: str) -> tuple[str, list]:
+    """The job's live placement group id and the group id each of its rollout actors runs in."""
+    import ray
+    from ray.util import placement_group_table
+
+    live = [i for i, g in placement_group_table().items() if g["name"] == f"{name}-placement" and g["state"] == "CREATED"]
+    assert len(live) == 1, placement_group_table()
+    return live[0], [ray.get(ray.get_actor(f"{name}-rollout-{i}").ready.remote())["placement_group"]
+                     for i in range(ACTORS)]
+
+
 def max_gap(a: dict, b: dict) -> float:
     assert a.keys() == b.keys()
     return max((a[k].float() - b[k].float()).abs().max().item() for k in a)
@@ -90,9 +109,12 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     cache = tmp_path / "toy"
     shutil.copytree(toy_cache, cache)
     straight = job_config("resume-straight", tmp_path / "straight", cache, redis_server)
-    summary = run_training(straight)
-    kill_job_actors(straight.name)
+    placed: list[tuple[str, list]] = []  # (the job's placement group id, its rollout actors' group ids)
+    summary = run_training(straight, on_iteration=lambda step, metrics: placed.append(groups_of(straight.name)))
     assert summary["state"] == "succeeded" and summary["step"] == ITERATIONS
+    assert all(actors == [group] * ACTORS for group, actors in placed) and len({g for g, _ in placed}) == 1
+    assert placement_states(straight.name) == ["REMOVED"]  # the run's end released it (and its actors)
+    kill_job_actors(straight.name)
 
     job = job_config("resume-stopped", tmp_path / "stopped", cache, redis_server)
     store, key = redis.Redis.from_url(redis_server), f"qsgrpo:hq:{job.name}"
@@ -111,7 +133,16 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
             crash.start()
             crashes.append(crash)
 
-    second = run_training(job, resume=True, on_iteration=kill_next_rollout)
+    after_kill: list[tuple[str, list]] = []
+
+    def kill_then_look(step: int, metrics: dict) -> None:
+        kill_next_rollout(step, metrics)
+        if step == KILL_IN:
+            after_kill.append(groups_of(job.name))
+
+    second = run_training(job, resume=True, on_iteration=kill_then_look)
+    group, actors = after_kill[0]
+    assert actors == [group] * ACTORS  # the restarted actor went back into its bundle
     kill_job_actors(job.name)
     assert second["state"] == "succeeded" and second["step"] == ITERATIONS and second["resumed_from"] == STOP_AFTER
     assert len(crashes) == 1

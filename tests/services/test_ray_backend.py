@@ -350,7 +350,7 @@ class RecordingRollouts:
 
     seen: list[bool] = []
 
-    def __init__(self, job, model_dir):
+    def __init__(self, job, model_dir, placement=None):
         RecordingRollouts.seen.append(registered(f"{job.name}-learner"))
 
 
@@ -374,8 +374,10 @@ def test_a_job_learner_starts_before_its_rollout_actors_and_its_failure_is_raise
 
     monkeypatch.setattr(services.ray_backend, "RayRollouts", RecordingRollouts)
     monkeypatch.setattr(RecordingRollouts, "seen", [])
+    # one rollout actor: its placement group (learner 0.5 + 0.5 CPU) fits beside the module's pool (1 CPU)
     named = job.model_copy(update={"name": f"overlap-{time.time_ns()}",
-                                   "ray": job.ray.model_copy(update={"backend": "ray"})})
+                                   "ray": job.ray.model_copy(update={"backend": "ray", "rollout_actors": 1,
+                                                                     "placement_timeout_s": 30})})
     with pytest.raises(RayActorError, match="no-model"):
         build_backend(named, tmp_path / "no-model", None, None)
     assert RecordingRollouts.seen == [True]

@@ -1,0 +1,94 @@
+"""A Ray job's learner and rollout actors are gang-scheduled in one placement group
+(`services.ray_backend.JobPlacement`, made by `qsgrpo.run.build_backend`): the cluster reserves
+all their resources at once or the job fails after `ray.placement_timeout_s`, naming what it asked
+for, with none of its actors started. On a local Ray of 2 CPUs (`local_ray`); no engine starts
+here. That the actors of a real job run inside their group, that a restarted actor returns to its
+bundle, and that the group goes when the run ends is checked by
+tests/reliability/test_ray_resume.py.
+"""
+from __future__ import annotations
+
+import time
+
+import pytest
+import ray
+from ray.util import placement_group_table
+
+from qsgrpo.config import JobConfig
+from services.ray_backend import JobPlacement, PlacementTimeout
+
+
+def job(name: str, **ray_section) -> JobConfig:
+    return JobConfig.model_validate({"name": name, "ray": {"backend": "ray", **ray_section}})
+
+
+def free_cpus(expected: float, timeout_s: float = 10.0) -> float:
+    """The cluster's free CPUs once they read `expected` (a removal is released asynchronously)."""
+    deadline = time.monotonic() + timeout_s
+    while (free := ray.available_resources().get("CPU", 0.0)) != expected and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return free
+
+
+def state_of(name: str) -> list[str]:
+    return [g["state"] for g in placement_group_table().values() if g["name"] == name]
+
+
+def test_bundles_follow_the_ray_section_and_an_actor_without_resources_gets_none(local_ray):
+    placement = JobPlacement(job("shape", rollout_actors=2, cpus_per_actor=0.5, gpus_per_actor=0, learner_cpus=0.25),
+                             "shape")
+    try:
+        assert placement.bundles == [{"CPU": 0.25}, {"CPU": 0.5}, {"CPU": 0.5}] and placement.strategy == "PACK"
+        placement.wait()
+        assert state_of("shape-placement") == ["CREATED"]
+        assert [placement.options(role)["scheduling_strategy"].placement_group_bundle_index for role in range(3)] == [0, 1, 2]
+    finally:
+        placement.remove()
+    assert state_of("shape-placement") == ["REMOVED"]
+
+    bare = JobPlacement(job("bare", rollout_actors=2, cpus_per_actor=0, learner_cpus=1), "bare")
+    try:
+        assert bare.bundles == [{"CPU": 1.0}]
+        assert bare.options(0)["scheduling_strategy"].placement_group_bundle_index == 0
+        assert bare.options(1) == bare.options(2) == {}  # placed as before, outside the group
+    finally:
+        bare.remove()
+    nothing = JobPlacement(job("nothing", rollout_actors=1, cpus_per_actor=0, learner_cpus=0), "nothing")
+    assert nothing.group is None and nothing.options(0) == {} and nothing.options(1) == {}
+    nothing.wait()  # nothing to place: returns at once
+    nothing.remove()
+
+
+def test_a_job_that_does_not_fit_fails_naming_its_bundles_and_starts_no_actor(local_ray, tmp_path):
+    from qsgrpo.run import build_backend
+
+    too_big = job("too-big", rollout_actors=3, cpus_per_actor=1, learner_cpus=1, placement_timeout_s=1)
+    started = time.monotonic()
+    with pytest.raises(PlacementTimeout, match=r"placement_timeout_s=1 s: asked for 4 bundles \[\{'CPU': 1\.0\}") as err:
+        build_backend(too_big, tmp_path / "never-loaded", None, None)
+    assert time.monotonic() - started < 10
+    assert "the cluster has {'CPU': 2.0, 'GPU': 0.0}" in str(err.value)
+    with pytest.raises(ValueError):
+        ray.get_actor("too-big-learner")
+    assert state_of("too-big-placement") == ["REMOVED"]
+    assert free_cpus(2.0) == 2.0
+
+
+def test_a_second_job_waits_for_all_its_resources_not_for_part_of_them(local_ray):
+    """A holds 1.5 of the 2 CPUs. B asks for 1 CPU in two bundles of 0.5: one would fit, but B gets
+    none of it (without the group B's learner would have started and held the free 0.5 while its
+    rollout actor waited). Once A is gone, B is placed."""
+    a = JobPlacement(job("a", rollout_actors=2, cpus_per_actor=0.5, learner_cpus=0.5), "a")
+    a.wait()
+    try:
+        b = JobPlacement(job("b", rollout_actors=1, cpus_per_actor=0.5, learner_cpus=0.5, placement_timeout_s=1), "b")
+        with pytest.raises(PlacementTimeout):
+            b.wait()
+        assert free_cpus(0.5) == 0.5  # B reserved nothing
+    finally:
+        a.remove()
+    b = JobPlacement(job("b", rollout_actors=1, cpus_per_actor=0.5, learner_cpus=0.5, placement_timeout_s=10), "b")
+    b.wait()
+    assert free_cpus(1.0) == 1.0
+    b.remove()
+    assert free_cpus(2.0) == 2.0
