@@ -74,6 +74,11 @@ class EngineConfig(BaseModel):
             block_size=self.block_size, enable_prefix_caching=self.enable_prefix_caching, seed=self.seed,
             logprobs_mode="raw_logprobs",
         )
+        if self.tensor_parallel_size > 1:
+            # TP workers are processes on the GPUs this process was given. Left to choose, vLLM takes
+            # its Ray executor inside any placement group (a Ray job's rollout actor is in one) and
+            # refuses the actor's bundle of `tensor_parallel_size` GPUs (one GPU per bundle there).
+            kwargs["distributed_executor_backend"] = "mp"
         if multimodal:
             kwargs["limit_mm_per_prompt"] = {"image": self.max_images_per_prompt}
         return kwargs

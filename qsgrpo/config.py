@@ -92,9 +92,9 @@ class RayConfig(_Section):
     placement_strategy: Literal["PACK", "STRICT_PACK", "SPREAD", "STRICT_SPREAD"] = Field(
         "PACK", description="Ray placement-group strategy of the job's learner and rollout actors, which are "
                             "gang-scheduled: all of them are placed, or none.")
-    placement_timeout_s: float = Field(
-        300.0, gt=0, le=86_400, description="Seconds the job waits for the cluster to place all its actors before it "
-                                            "fails, naming what it asked for and what the cluster has.")
+    placement_timeout_s: int = Field(
+        300, ge=1, le=86_400, description="Whole seconds (Ray's unit) the job waits for the cluster to place all its "
+                                          "actors before it fails, naming what it asked for and what the cluster has.")
 
 
 class EngineSettings(_Section):

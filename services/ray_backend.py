@@ -140,7 +140,7 @@ class JobPlacement:
             return
         self.remove()
         raise PlacementTimeout(
-            f"the Ray cluster did not place this job's actors within ray.placement_timeout_s={self.timeout_s:g} s: "
+            f"the Ray cluster did not place this job's actors within ray.placement_timeout_s={self.timeout_s} s: "
             f"asked for {len(self.bundles)} bundles {self.bundles} ({self.strategy}), the cluster has "
             f"{_cpus_gpus(ray.cluster_resources())} ({_cpus_gpus(ray.available_resources())} free); lower ray.rollout_actors, "
             "ray.cpus_per_actor / gpus_per_actor or ray.learner_cpus / learner_gpus, or add nodes")

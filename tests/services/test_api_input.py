@@ -40,7 +40,8 @@ def _locs(reply) -> list[tuple]:
     ({"policy": {"model_path": "models/sft"}}, ("body", "data"), "value_error"),  # no hard_split: failed at start
     ({"engine": {"max_model_len": 4096}}, ("body", "engine"), "value_error"),  # beyond the toy's 1024 positions
     ({"optim": {"device": "cuda"}, "ray": {"backend": "ray"}}, ("body", "ray"), "value_error"),  # no learner GPU
-    ({"ray": {"placement_timeout_s": 0}}, ("body", "ray", "placement_timeout_s"), "greater_than"),
+    ({"ray": {"placement_timeout_s": 0}}, ("body", "ray", "placement_timeout_s"), "greater_than_equal"),
+    ({"ray": {"placement_timeout_s": 0.5}}, ("body", "ray", "placement_timeout_s"), "int_from_float"),  # Ray waits in whole seconds
     ({"ray": {"placement_strategy": "ANYWHERE"}}, ("body", "ray", "placement_strategy"), "literal_error"),
 ])
 def test_malformed_config_is_422_naming_the_field(live, body, loc, kind):
