@@ -31,7 +31,7 @@ from tests.services.conftest import RayHead, head_env
 from tests.services.fake_training import expected_metrics
 
 pytestmark = pytest.mark.timeout(300)
-ITERATIONS = 40
+ITERATIONS = 20  # the kill comes at step 2: 18 iterations of 0.3 s (FAKE_ITER_S) to spare
 
 
 def kill_tree(pid: int) -> None:

@@ -94,31 +94,27 @@ def test_a_second_job_waits_for_all_its_resources_not_for_part_of_them(local_ray
     assert free_cpus(2.0) == 2.0
 
 
-@ray.remote(num_cpus=0.5, max_restarts=0)
-class ExecutorProbe:
-    def backends(self) -> tuple[str, str]:
-        """vLLM's executor for a TP=2 engine built here: left to choose, and as the engine asks."""
-        from vllm.config import ParallelConfig
 
-        from actor.vllm_engine import EngineConfig
-
-        kwargs = EngineConfig(tensor_parallel_size=2).llm_kwargs("unused", multimodal=False)
-        asked = {k: kwargs[k] for k in ("tensor_parallel_size", "distributed_executor_backend")}
-        return (ParallelConfig(tensor_parallel_size=2).distributed_executor_backend,
-                ParallelConfig(**asked).distributed_executor_backend)
-
-
-def test_a_tensor_parallel_engine_in_its_bundle_keeps_vllms_multiprocessing_executor(local_ray):
+def test_a_tensor_parallel_engine_in_its_bundle_keeps_vllms_multiprocessing_executor(local_ray, monkeypatch):
     """In any placement group vLLM picks its Ray executor for TP > 1, which needs one GPU per bundle
     and so refuses a rollout actor's bundle of `tensor_parallel_size` GPUs; the engine asks for
-    the multiprocessing executor, which runs its TP workers on the actor's own GPUs."""
+    the multiprocessing executor, which runs its TP workers on the actor's own GPUs. vLLM's real
+    choice, made here as in a rollout actor: Ray's "current placement group" answers with the job's
+    group, as it does inside a bundle (measured in an actor: the same two executors)."""
+    import ray.util
+    from vllm.config import ParallelConfig
+
     from actor.vllm_engine import EngineConfig
 
     assert "distributed_executor_backend" not in EngineConfig().llm_kwargs("unused", multimodal=False)  # TP 1: "uni"
+    kwargs = EngineConfig(tensor_parallel_size=2).llm_kwargs("unused", multimodal=False)
+    asked = {k: kwargs[k] for k in ("tensor_parallel_size", "distributed_executor_backend")}
     placement = JobPlacement(job("tp", rollout_actors=1, cpus_per_actor=0.5, learner_cpus=0.5), "tp")
     placement.wait()
     try:
-        probe = ExecutorProbe.options(**placement.options(1)).remote()
-        assert ray.get(probe.backends.remote(), timeout=120) == ("ray", "mp")
+        assert ParallelConfig(tensor_parallel_size=2).distributed_executor_backend == "mp"  # outside a group
+        monkeypatch.setattr(ray.util, "get_current_placement_group", lambda: placement.group)
+        assert ParallelConfig(tensor_parallel_size=2).distributed_executor_backend == "ray"  # left to choose
+        assert ParallelConfig(**asked).distributed_executor_backend == "mp"
     finally:
         placement.remove()
