@@ -37,7 +37,6 @@ import argparse
 import statistics
 import sys
 import tempfile
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -45,7 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import (Run, Stopwatch, TimedEngine, format_table, machine_line, pinned_overrides,  # noqa: E402
-                          pinned_policy, ratio, set_threads, synchronize, target, targets_table)
+                          pinned_policy, ratio, set_threads, target, targets_table)
 
 PHASES = ("rollout", "engine", "scoring", "ref_logprobs", "forward_backward", "optimizer", "weight_push", "iteration")
 
@@ -160,11 +159,10 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
     bare_model = load_policy(model_dir).to(learner.device).train(False)  # the same device as the learner's
 
     def timed(fn) -> float:
-        synchronize()
-        started = time.perf_counter()
-        fn()
-        synchronize()
-        return time.perf_counter() - started
+        """One reading of `fn`'s seconds (a fresh Stopwatch: CUDA synchronised around the call)."""
+        watch = Stopwatch()
+        watch.wrap(fn)()
+        return watch.seconds
 
     logp_s, update_s, bare_s, once_s = [], [], [], []
     for _ in range(repeats):

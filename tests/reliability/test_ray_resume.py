@@ -40,6 +40,7 @@ from safetensors.torch import load_file
 from bench.bench_e2e import read_metrics
 from tests.killers import KillWhenBusy
 from tests.reliability.helpers import policy_weights
+from tests.services.test_ray_placement import state_of
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 ITERATIONS, STOP_AFTER, KILL_IN = 4, 2, 4
@@ -78,12 +79,6 @@ def kill_job_actors(name: str, timeout_s: float = 60.0) -> None:
         time.sleep(0.1)
 
 
-def placement_states(name: str) -> list[str]:
-    from ray.util import placement_group_table
-
-    return [g["state"] for g in placement_group_table().values() if g["name"] == f"{name}-placement"]
-
-
 def groups_of(name: str) -> tuple[str, list]:
     """The job's live placement group id and the group id each of its rollout actors runs in."""
     import ray
@@ -113,7 +108,7 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     summary = run_training(straight, on_iteration=lambda step, metrics: placed.append(groups_of(straight.name)))
     assert summary["state"] == "succeeded" and summary["step"] == ITERATIONS
     assert all(actors == [group] * ACTORS for group, actors in placed) and len({g for g, _ in placed}) == 1
-    assert placement_states(straight.name) == ["REMOVED"]  # the run's end released it (and its actors)
+    assert state_of(f"{straight.name}-placement") == ["REMOVED"]  # the run's end released it (and its actors)
     kill_job_actors(straight.name)
 
     job = job_config("resume-stopped", tmp_path / "stopped", cache, redis_server)
