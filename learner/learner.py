@@ -302,9 +302,10 @@ class Learner:
     def state(self) -> dict:
         """Everything to resume exactly (a snapshot of CPU tensors, whatever the learner's device;
         safe for `torch.save`, weights_only loads; `load_state` puts them back on the device)."""
+        model, optimizer = self._tensor_state()
         return {
-            "model": _cpu_copy(self.policy.state_dict()),
-            "optimizer": _cpu_copy(self.optimizer.state_dict()),
+            "model": model,
+            "optimizer": optimizer,
             "scheduler": copy.deepcopy(self.scheduler.state_dict()),
             "step": self.step,
             "version": self.version,
@@ -320,8 +321,7 @@ class Learner:
         """Restore what `state()` saved into this learner (same model architecture and settings, but
         for `total_steps`: the saved step count continues on this learner's schedule, so a run
         extended to more iterations keeps decaying to its new end instead of sitting at lr 0)."""
-        self.policy.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self._load_tensor_state(state["model"], state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])  # also overwrites the LRSchedule's fields
         s = self.settings
         schedule = LRSchedule(s.warmup_ratio, s.total_steps, s.schedule)
@@ -337,6 +337,16 @@ class Learner:
             for index, generator in enumerate(rng["cuda"][:torch.cuda.device_count()]):
                 torch.cuda.set_rng_state(generator, index)
         random.setstate(_as_python_rng_state(rng["python"]))
+
+
+    def _tensor_state(self) -> tuple[dict, dict]:
+        """CPU copies of the model's and the optimiser's state dicts (the optimiser's keyed by
+        parameter index, torch's own format)."""
+        return _cpu_copy(self.policy.state_dict()), _cpu_copy(self.optimizer.state_dict())
+
+    def _load_tensor_state(self, model: dict, optimizer: dict) -> None:
+        self.policy.load_state_dict(model)
+        self.optimizer.load_state_dict(optimizer)
 
 
 def module_copy(model: torch.nn.Module, device: torch.device | str) -> torch.nn.Module:

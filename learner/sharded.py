@@ -1,0 +1,232 @@
+"""The learner over several processes: data parallel, parameters sharded with FSDP2.
+
+`ShardedLearner` is a `learner.learner.Learner` in each rank of an initialised torch.distributed
+process group (gloo on CPUs, NCCL on GPUs). Policy and reference are sharded with `fully_shard`
+(every module class the model names in `_no_split_modules`, its decoder layers and vision blocks,
+is a unit; the root unit holds the rest: embeddings, final norm, head), AdamW holds only the local
+shards, so a policy and its optimiser state that do not fit one device fit the group.
+
+Contracts (on top of the Learner's):
+- Every rank is given the whole mini-batch; rank r takes the r-th of `world` contiguous shares of
+  its groups, as equal as possible (earlier shares one larger). Each
+  pass runs as many forwards on every rank, so the collectives match: a rank with a smaller share
+  (or none, with fewer groups than ranks) also runs its missing passes on the mini-batch's first
+  group, with zero weight in the loss.
+- `ref_logprobs` / `old_logprobs` return the log-probs of the rank's own share, and `update` takes
+  those back (per rank, as the Ray learner hands them).
+- The loss is the Learner's: per-group losses averaged over the whole mini-batch. Rank r
+  backpropagates the sum of its groups' losses times `world / n_groups`, and FSDP averages the
+  gradients over the `world` ranks, so the step equals the one-process step up to float rounding
+  (reduction order). Metrics are merged over all groups, in mini-batch order, on every rank.
+- NaN/inf guard: a rank that sees non-finite inputs or loss still runs its passes and its
+  backward (the collectives must match); the ranks then agree (an all-reduce) to skip the step,
+  with the reason "inputs" if any rank saw such inputs, else "loss"; the gradient norm is the
+  group's and the same on every rank, so a "grad_norm" skip is common too.
+- `state()`, `export_weights()` and `cpu_policy()` are collectives: every rank must call them. Rank 0
+  gets the whole (unsharded, CPU) value, in the one-process Learner's format (optimiser state keyed
+  by parameter index), other ranks an empty one: a checkpoint loads into any number of ranks,
+  one included. `load_state` takes that whole state on every rank and keeps its shards.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.distributed as dist
+
+from learner.algos import merge_stats, policy_loss
+from learner.learner import Learner, LearnerSettings, TrainGroup
+
+
+class _Passes(torch.nn.Module):
+    """The FSDP root around a model: its forward is one teacher-forced pass, so the root unit's
+    parameters (those in no decoder-layer unit) are gathered around the whole pass."""
+
+    def __init__(self, inner: torch.nn.Module):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, batch):
+        return Learner._logprobs(self.inner, batch)
+
+
+PREFIX = "inner."
+
+
+def shard(model: torch.nn.Module, mesh) -> _Passes:
+    """`model` sharded in place over `mesh`: one unit per module of a class in `_no_split_modules`,
+    the rest in the root unit; returns the root, whose forward(batch) gives (log-probs, mask)."""
+    from torch.distributed.fsdp import fully_shard
+
+    units = set(getattr(model, "_no_split_modules", None) or ())
+    for module in model.modules():
+        if type(module).__name__ in units:
+            fully_shard(module, mesh=mesh)
+    root = _Passes(model)
+    fully_shard(root, mesh=mesh)
+    return root
+
+
+def share_bounds(n: int, world: int, rank: int) -> tuple[int, int]:
+    """[start, stop) of rank's share of n groups: `world` contiguous shares, the first `n % world`
+    one larger (a rank past the groups gets an empty one)."""
+    size, extra = divmod(n, world)
+    start = rank * size + min(rank, extra)
+    return start, start + size + (rank < extra)
+
+
+class ShardedLearner(Learner):
+    """One rank of a data-parallel, FSDP-sharded learner; see the module docstring."""
+
+    def __init__(self, policy: torch.nn.Module, reference: torch.nn.Module, pad_id: int,
+                 settings: LearnerSettings | None = None, version: int = 0, processor=None):
+        if not dist.is_initialized():
+            raise RuntimeError("ShardedLearner needs an initialised torch.distributed process group")
+        from torch.distributed.device_mesh import init_device_mesh
+
+        self.rank, self.world = dist.get_rank(), dist.get_world_size()
+        device = next(policy.parameters()).device
+        mesh = init_device_mesh(device.type, (self.world,))
+        self._model_class, self._config = type(policy), policy.config
+        self._names = [name for name, _ in policy.named_parameters()]  # the optimiser's parameter order
+        reference.eval().requires_grad_(False)
+        self._passes = {id(policy): shard(policy, mesh), id(reference): shard(reference, mesh)}
+        super().__init__(policy, reference, pad_id, settings, version, processor)
+        self._round = None  # (n groups, padding passes, padding batch) of the update in progress
+
+    def _logprobs(self, model: torch.nn.Module, batch):
+        return self._passes[id(model)](batch)
+
+    def _mine(self, groups: Sequence[TrainGroup]) -> list[TrainGroup]:
+        start, stop = share_bounds(len(groups), self.world, self.rank)
+        return list(groups[start:stop])
+
+    def _padding(self, groups: Sequence[TrainGroup]) -> tuple[int, object]:
+        """How many passes this rank adds to match the largest share, and the batch they run on."""
+        largest = -(-len(groups) // self.world)
+        missing = largest - len(self._mine(groups))
+        return missing, (self._batch(groups[0]) if missing else None)
+
+    @torch.no_grad()
+    def _teacher_forced(self, model: torch.nn.Module, groups: Sequence[TrainGroup]) -> list[torch.Tensor]:
+        out = super()._teacher_forced(model, self._mine(groups))
+        missing, batch = self._padding(groups)
+        for _ in range(missing):
+            self._logprobs(model, batch)
+        return out
+
+    def _check(self, groups, old, ref) -> None:
+        if groups:  # a rank with no share has nothing to check
+            super()._check(groups, old, ref)
+        elif (old is not None and len(old)) or len(ref):
+            raise ValueError(f"this rank has no groups but was given {len(ref)} ref log-prob tensors")
+
+    def update(self, groups: Sequence[TrainGroup], old: Sequence[torch.Tensor] | None,
+               ref: Sequence[torch.Tensor]) -> dict[str, float]:
+        """`old` and `ref`: this rank's share's, as its `old_logprobs` / `ref_logprobs` gave them."""
+        if not groups:
+            raise ValueError("update needs at least one group")
+        self._round = (len(groups), *self._padding(groups))
+        try:
+            metrics = super().update(self._mine(groups), old, ref)
+        finally:
+            self._round = None
+        metrics["groups"] = float(len(groups))
+        metrics["responses"] = float(sum(len(g.responses) for g in groups))
+        return metrics
+
+    def _step(self, prepared) -> dict:
+        """One optimiser step of the whole group (module docstring: loss scale, padding, NaN guard)."""
+        s = self.settings
+        n_groups, missing, padding = self._round
+        self.optimizer.zero_grad(set_to_none=True)
+        lr = self.optimizer.param_groups[0]["lr"]
+        bad_inputs = bad_loss = False
+        results = []  # (loss, stats) of this rank's groups with a finite loss
+        for item in prepared:
+            batch, old, ref, adv = item
+            logp, mask = self._logprobs(self.policy, batch)
+            captured = old is None
+            if captured:  # no optimiser step yet: this forward pass runs under pi_old
+                old = logp.detach()
+            bad_inputs |= not ((captured or torch.isfinite(old[mask]).all()) and torch.isfinite(ref[mask]).all()
+                               and torch.isfinite(adv).all())
+            loss, group_stats = policy_loss(logp, old, ref, adv, mask, s.clip_eps, s.beta)
+            if torch.isfinite(loss):
+                if captured:
+                    item[1] = old
+                results.append((float(loss.detach()), {k: float(v) for k, v in group_stats.items()}))
+            else:
+                bad_loss = True
+            (loss * (self.world / n_groups)).backward()  # run even when bad: the collectives must match
+        for _ in range(missing):
+            logp, _mask = self._logprobs(self.policy, padding)
+            (logp.sum() * 0.0).backward()
+        flags = torch.tensor([float(bad_inputs), float(bad_loss)], device=self.device)
+        dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+        if flags[0] > 0:
+            return self._skip(lr, "inputs")
+        if flags[1] > 0:
+            return self._skip(lr, "loss")
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, s.max_grad_norm)
+        grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
+        if not torch.isfinite(grad_norm):
+            return self._skip(lr, "grad_norm")
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        every = [None] * self.world
+        dist.all_gather_object(every, results)  # rank order is mini-batch order (contiguous shares)
+        results = [r for part in every for r in part]
+        merged = merge_stats([{k: torch.tensor(v) for k, v in stats.items()} for _, stats in results])
+        return {"skipped": False, "loss": sum(loss for loss, _ in results) / len(results),
+                "grad_norm": float(grad_norm), "lr": lr, **{k: float(v) for k, v in merged.items()}}
+
+    def _full_model_state(self) -> dict[str, torch.Tensor]:
+        """The whole policy state dict on rank 0 (CPU, the model's own names), {} elsewhere."""
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
+
+        full = get_model_state_dict(self._passes[id(self.policy)],
+                                    options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+        return {name.removeprefix(PREFIX): tensor for name, tensor in full.items()}
+
+    def _tensor_state(self) -> tuple[dict, dict]:
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict
+
+        model = self._full_model_state()
+        full = get_optimizer_state_dict(self._passes[id(self.policy)], self.optimizer,
+                                        options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+        if self.rank != 0:
+            return {}, {}
+        index = {PREFIX + name: i for i, name in enumerate(self._names)}
+        optimizer = {"state": {index[name]: value for name, value in full["state"].items()},
+                     "param_groups": [{**group, "params": [index[name] for name in group["params"]]}
+                                      for group in full["param_groups"]]}
+        return model, optimizer
+
+    def _load_tensor_state(self, model: dict, optimizer: dict) -> None:
+        from torch.distributed.checkpoint.state_dict import (StateDictOptions, set_model_state_dict,
+                                                             set_optimizer_state_dict)
+
+        root, options = self._passes[id(self.policy)], StateDictOptions(full_state_dict=True)
+        set_model_state_dict(root, {PREFIX + name: tensor for name, tensor in model.items()}, options=options)
+        names = [PREFIX + name for name in self._names]
+        by_name = {"state": {names[int(i)]: value for i, value in optimizer["state"].items()},
+                   "param_groups": [{**group, "params": [names[int(i)] for i in group["params"]]}
+                                    for group in optimizer["param_groups"]]}
+        set_optimizer_state_dict(root, self.optimizer, by_name, options=options)
+
+    def export_weights(self) -> dict[str, torch.Tensor]:
+        """The whole policy under HF names, CPU, on rank 0 ({} elsewhere); a collective."""
+        return {name: tensor.contiguous() for name, tensor in self._full_model_state().items()}
+
+    def cpu_policy(self) -> torch.nn.Module | None:
+        """An unsharded CPU copy of the policy on rank 0 (None elsewhere); a collective."""
+        full = self._full_model_state()
+        if self.rank != 0:
+            return None
+        with torch.device("meta"):
+            model = self._model_class(self._config)
+        model.load_state_dict(full, assign=True)
+        model.tie_weights()
+        return model.eval()

@@ -1,0 +1,71 @@
+"""What each rank of tests/learner/test_sharded.py runs (a spawned process of a 2-rank gloo group).
+
+Every scenario writes its results to `<out>/<scenario>-rank<r>.pt`; the test compares them with a
+one-process Learner run in the test's own process.
+"""
+from __future__ import annotations
+
+import copy
+import datetime
+import os
+
+import torch
+import torch.distributed as dist
+
+from learner.learner import LearnerSettings
+from learner.sharded import ShardedLearner
+from tests.learner.test_learner import PAD, groups_of, tiny_llama
+
+SETTINGS = dict(lr=3e-3, max_grad_norm=0.5, weight_decay=0.01, warmup_ratio=0.0, total_steps=100)
+
+
+def three_groups():
+    """Three groups over two ranks: shares of two and one, so rank 1 runs a padding pass (no version
+    check: each iteration reuses them)."""
+    from learner.learner import TrainGroup
+
+    return groups_of(None) + [TrainGroup([4, 4, 9], [[80, 81], [90, 91, 92]], [0.3, 1.9])]
+
+
+def make(seed=0, tied=False, **settings):
+    policy = tiny_llama(seed, tied)
+    return ShardedLearner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**{**SETTINGS, **settings}))
+
+
+def iterate(learner, groups):
+    return learner.update(groups, None, learner.ref_logprobs(groups))
+
+
+def run(rank: int, world: int, port: int, out: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    # a collective one rank skips fails in a minute instead of hanging the suite
+    dist.init_process_group("gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=60))
+    try:
+        save = lambda name, value: torch.save(value, os.path.join(out, f"{name}-rank{rank}.pt"))
+        # two iterations on three groups (uneven shares), then the whole state and weights
+        learner = make()
+        metrics = [iterate(learner, three_groups()) for _ in range(2)]
+        save("train", {"metrics": metrics, "state": learner.state(), "weights": learner.export_weights(),
+                       "policy": learner.cpu_policy(), "ref_shapes": [tuple(t.shape) for t in learner.ref_logprobs(three_groups())]})
+        # one group over two ranks: rank 1 has no share at all
+        single = make()
+        save("one_group", {"metrics": iterate(single, groups_of()[:1]), "weights": single.export_weights()})
+        # a NaN in rank 1's reference log-probs: both ranks skip, nothing moves
+        guarded = make()
+        groups = groups_of()
+        ref = guarded.ref_logprobs(groups)
+        if rank == 1:
+            ref[0][0, 0] = float("nan")
+        before = guarded.export_weights()
+        skipped = guarded.update(groups, None, ref)
+        save("nan", {"metrics": skipped, "before": before, "after": guarded.export_weights(), "step": guarded.step})
+        # a one-process state (tied embeddings) loaded into the group, then one more iteration; as on
+        # a resume, policy and reference start from the SFT weights (seed 2) and the state moves the policy
+        state = torch.load(os.path.join(out, "one_process_state.pt"), weights_only=True)
+        resumed = make(seed=2, tied=True)
+        resumed.load_state(state)
+        save("resumed", {"metrics": iterate(resumed, three_groups()), "weights": resumed.export_weights(),
+                         "version": resumed.version, "step": resumed.step})
+    finally:
+        dist.destroy_process_group()

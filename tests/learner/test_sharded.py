@@ -1,0 +1,134 @@
+"""The FSDP learner (learner.sharded) on two gloo ranks against the one-process Learner.
+
+One spawned 2-rank group runs every scenario (tests/learner/sharded_ranks.py); each test reads
+its results and compares them with a Learner run here on the same model and groups. Equal up to
+float rounding: the two sum the same gradients in another order.
+"""
+import copy
+import math
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from learner.learner import Learner, LearnerSettings
+from learner.sharded import share_bounds
+from tests.learner import sharded_ranks
+from tests.learner.test_learner import PAD, groups_of, tiny_llama
+
+WORLD = 2
+COMPARED = ("loss", "grad_norm", "kl_mean", "clip_frac", "ratio_mean", "ratio_max", "ratio_min",
+            "surrogate_mean", "lr", "tokens", "groups", "responses", "version", "step", "steps_taken")
+
+
+def one_process(seed=0, tied=False) -> Learner:
+    policy = tiny_llama(seed, tied)
+    return Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**sharded_ranks.SETTINGS))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ranks(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sharded")
+    resumed = one_process(seed=2, tied=True)  # the one-process run the group resumes (scenario "resumed")
+    sharded_ranks.iterate(resumed, sharded_ranks.three_groups())
+    torch.save(resumed.state(), out / "one_process_state.pt")
+    mp.spawn(sharded_ranks.run, args=(WORLD, free_port(), str(out)), nprocs=WORLD)
+    load = lambda name, rank: torch.load(out / f"{name}-rank{rank}.pt", weights_only=False)
+    return load, resumed
+
+
+def assert_metrics_match(sharded: dict, single: dict):
+    for key in COMPARED:
+        assert sharded[key] == pytest.approx(single[key], rel=1e-5, abs=1e-6), key
+
+
+def assert_weights_match(a: dict, b: dict):
+    """Within 1e-5: seen up to 1.3e-6 apart after two AdamW steps at lr 3e-3 (the size of one step,
+    which a wrong gradient would move a weight by)."""
+    assert a.keys() == b.keys()
+    for name in a:
+        assert torch.allclose(a[name], b[name], atol=1e-5), name
+
+
+@pytest.mark.parametrize("n, expected", [(3, [(0, 2), (2, 3)]), (1, [(0, 1), (1, 1)]), (4, [(0, 2), (2, 4)])])
+def test_shares_are_contiguous_and_as_equal_as_possible(n, expected):
+    assert [share_bounds(n, WORLD, r) for r in range(WORLD)] == expected
+
+
+def test_two_ranks_train_as_one_process(ranks):
+    """Uneven shares (2 + 1 groups): the same metrics every iteration and the same weights after two."""
+    load, _ = ranks
+    single = one_process()
+    expected = [sharded_ranks.iterate(single, sharded_ranks.three_groups()) for _ in range(2)]
+    for rank in range(WORLD):
+        got = load("train", rank)
+        for a, b in zip(got["metrics"], expected):
+            assert_metrics_match(a, b)
+        assert got["ref_shapes"] == [(len(g.responses), max(map(len, g.responses)))
+                                     for g in sharded_ranks.three_groups()[slice(*share_bounds(3, WORLD, rank))]]
+    assert_weights_match(load("train", 0)["weights"], single.export_weights())
+    assert load("train", 1)["weights"] == {} and load("train", 1)["policy"] is None
+
+
+def test_rank_zero_state_has_the_one_process_format(ranks):
+    """Optimiser state keyed by parameter index, as Learner.state() writes it; scheduler and counters equal."""
+    load, _ = ranks
+    single = one_process()
+    for _ in range(2):
+        sharded_ranks.iterate(single, sharded_ranks.three_groups())
+    got, want = load("train", 0)["state"], single.state()
+    assert (got["step"], got["version"], got["steps_skipped"]) == (want["step"], want["version"], 0)
+    assert got["scheduler"] == want["scheduler"]
+    assert_weights_match(got["model"], want["model"])
+    assert got["optimizer"]["param_groups"] == want["optimizer"]["param_groups"]
+    assert got["optimizer"]["state"].keys() == want["optimizer"]["state"].keys()
+    for index, values in want["optimizer"]["state"].items():
+        for key, value in values.items():
+            assert torch.allclose(got["optimizer"]["state"][index][key], value, atol=1e-6), (index, key)
+    assert load("train", 1)["state"]["model"] == {}
+
+
+def test_cpu_policy_is_the_whole_trained_model(ranks):
+    load, _ = ranks
+    got = load("train", 0)
+    policy = got["policy"]
+    assert not any(hasattr(p, "full_tensor") for p in policy.parameters())  # plain tensors, not shards
+    assert_weights_match({k: v for k, v in policy.state_dict().items()}, got["weights"])
+
+
+def test_a_rank_without_groups_still_trains_with_the_others(ranks):
+    """One group over two ranks: rank 1 only runs padding passes, and the step is the group's."""
+    load, _ = ranks
+    single = one_process()
+    expected = sharded_ranks.iterate(single, groups_of()[:1])
+    for rank in range(WORLD):
+        assert_metrics_match(load("one_group", rank)["metrics"], expected)
+    assert_weights_match(load("one_group", 0)["weights"], single.export_weights())
+
+
+def test_a_non_finite_input_on_one_rank_skips_the_step_on_every_rank(ranks):
+    load, _ = ranks
+    for rank in range(WORLD):
+        got = load("nan", rank)
+        assert got["metrics"]["steps_skipped"] == 1 and got["metrics"]["skipped_nonfinite_inputs"] == 1
+        assert got["step"] == 0 and "loss" not in got["metrics"]
+    assert_weights_match(load("nan", 0)["after"], load("nan", 0)["before"])
+
+
+def test_a_one_process_checkpoint_resumes_on_two_ranks(ranks):
+    """Tied embeddings; the group starts from the SFT weights, one step behind the state it loads."""
+    load, resumed = ranks
+    expected = sharded_ranks.iterate(resumed, sharded_ranks.three_groups())
+    for rank in range(WORLD):
+        got = load("resumed", rank)
+        assert (got["version"], got["step"]) == (2, 2)
+        assert_metrics_match(got["metrics"], expected)
+    assert_weights_match(load("resumed", 0)["weights"], resumed.export_weights())
+    assert not math.isnan(expected["loss"])
