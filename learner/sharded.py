@@ -225,8 +225,11 @@ class ShardedLearner(Learner):
         full = self._full_model_state()
         if self.rank != 0:
             return None
-        with torch.device("meta"):
+        with torch.device("meta"):  # no weights initialised only to be overwritten
             model = self._model_class(self._config)
         model.load_state_dict(full, assign=True)
         model.tie_weights()
+        for name, buffer in self.policy.named_buffers():  # FSDP shards parameters only: buffers are whole here
+            owner, _, leaf = name.rpartition(".")
+            model.get_submodule(owner)._buffers[leaf] = buffer.detach().to("cpu", copy=True)
         return model.eval()

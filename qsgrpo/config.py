@@ -88,6 +88,10 @@ class RayConfig(_Section):
     gpus_per_actor: float = Field(0.0, ge=0, le=8, description="GPUs declared on each rollout actor.")
     learner_cpus: float = Field(1.0, ge=0, le=256, description="CPUs declared on the learner actor.")
     learner_gpus: float = Field(0.0, ge=0, le=8, description="GPUs declared on the learner actor; with optim.device auto it trains on one of them.")
+    learner_workers: int = Field(
+        1, ge=1, le=64, description="Learner actors (ranks); above 1 they train as one data-parallel learner with the "
+                                    "policy and reference sharded over them (FSDP, learner.sharded), each declaring "
+                                    "ray.learner_cpus / learner_gpus. Ray jobs only.")
     max_actor_restarts: int = Field(3, ge=0, le=100, description="Restarts of a dead rollout actor before the job fails.")
     placement_strategy: Literal["PACK", "STRICT_PACK", "SPREAD", "STRICT_SPREAD"] = Field(
         "PACK", description="Ray placement-group strategy of the job's learner and rollout actors, which are "
@@ -166,13 +170,16 @@ class JobConfig(_Section):
 
     @field_validator("ray")
     @classmethod
-    def _ray_learner_declares_its_gpu(cls, value: RayConfig, info: ValidationInfo) -> RayConfig:
+    def _ray_learner_is_one_it_can_have(cls, value: RayConfig, info: ValidationInfo) -> RayConfig:
         """A Ray learner actor that declares no GPU gets none it may take (Ray schedules GPUs by what
-        actors declare), so a CUDA learner there must declare one."""
+        actors declare), so a CUDA learner there must declare one; several learner ranks are Ray actors."""
         optim = info.data.get("optim")
         if optim is not None and optim.device == "cuda" and value.backend == "ray" and value.learner_gpus == 0:
             raise ValueError("optim.device = 'cuda' in a Ray job needs ray.learner_gpus > 0 (the learner actor "
                              "only takes the GPUs it declares)")
+        if value.learner_workers > 1 and value.backend != "ray":
+            raise ValueError(f"ray.learner_workers = {value.learner_workers} needs ray.backend = 'ray' (a local job "
+                             "trains in its one process)")
         return value
 
     @model_validator(mode="after")

@@ -95,13 +95,15 @@ def learner_device(job: JobConfig):
     return torch.device(want)
 
 
-def build_learner(job: JobConfig, model_dir: str, tokenizer=None, processor=None):
+def build_learner(job: JobConfig, model_dir: str, tokenizer=None, processor=None, sharded: bool = False):
     """The job's learner: policy and frozen reference both from the SFT dir, on `learner_device`,
     its pad id (from `tokenizer`, loaded from the dir when not given), and a VLM policy's processor
     (so the learner sees the frames the engine sampled with; `processor`, where the caller has
     loaded it already, else from the dir). The one-process backend and the Ray learner actor both
-    build it here."""
+    build it here. `sharded`: one rank of a `learner.sharded.ShardedLearner`, in a process that has
+    joined its torch.distributed group."""
     from learner.learner import Learner
+    from learner.sharded import ShardedLearner
     from learner.model import load_policy, vlm_processor
     from policy.tokenizer import load_tokenizer, special_ids
 
@@ -114,8 +116,9 @@ def build_learner(job: JobConfig, model_dir: str, tokenizer=None, processor=None
         pad = processor.tokenizer.pad_token_id
         if pad is None:
             raise ValueError(f"the tokenizer of {model_dir} has no pad token; the learner pads its rows with it")
-    return Learner(load_policy(model_dir).to(device), load_policy(model_dir).to(device), pad, learner_settings(job),
-                   processor=processor)
+    kind = ShardedLearner if sharded else Learner
+    return kind(load_policy(model_dir).to(device), load_policy(model_dir).to(device), pad, learner_settings(job),
+                processor=processor)
 
 
 class LocalRollouts:

@@ -366,7 +366,8 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer, processor=
     job's placement group, reserved before either is submitted (`services.ray_backend.JobPlacement`);
     `release_backend` removes it when the run ends."""
     if job.ray.backend == "ray":
-        from services.ray_backend import JobPlacement, RayLearner, RayRollouts, ensure_ray
+        from services.ray_backend import JobPlacement, RayRollouts, ensure_ray
+        from services.ray_learner import RayLearner
 
         ensure_ray(job)
         placement = JobPlacement(job, job.name)  # gang-scheduled: every actor's resources, or none

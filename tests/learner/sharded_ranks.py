@@ -32,6 +32,15 @@ def make(seed=0, tied=False, **settings):
     return ShardedLearner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**{**SETTINGS, **settings}))
 
 
+def response_logprobs(model) -> torch.Tensor:
+    """The first group's teacher-forced log-probs under a plain (unsharded) module."""
+    from learner.model import collate_group, group_logprobs
+
+    group = groups_of(None)[0]
+    with torch.no_grad():
+        return group_logprobs(model, collate_group(group.prompt_ids, group.responses, PAD))[0]
+
+
 def iterate(learner, groups):
     return learner.update(groups, None, learner.ref_logprobs(groups))
 
@@ -46,8 +55,10 @@ def run(rank: int, world: int, port: int, out: str) -> None:
         # two iterations on three groups (uneven shares), then the whole state and weights
         learner = make()
         metrics = [iterate(learner, three_groups()) for _ in range(2)]
+        policy = learner.cpu_policy()
         save("train", {"metrics": metrics, "state": learner.state(), "weights": learner.export_weights(),
-                       "policy": learner.cpu_policy(), "ref_shapes": [tuple(t.shape) for t in learner.ref_logprobs(three_groups())]})
+                       "policy": policy, "policy_logprobs": None if policy is None else response_logprobs(policy),
+                       "ref_shapes": [tuple(t.shape) for t in learner.ref_logprobs(three_groups())]})
         # one group over two ranks: rank 1 has no share at all
         single = make()
         save("one_group", {"metrics": iterate(single, groups_of()[:1]), "weights": single.export_weights()})

@@ -95,12 +95,18 @@ def test_rank_zero_state_has_the_one_process_format(ranks):
     assert load("train", 1)["state"]["model"] == {}
 
 
-def test_cpu_policy_is_the_whole_trained_model(ranks):
+def test_cpu_policy_is_the_whole_trained_model_and_runs(ranks):
+    """Plain tensors, the trained weights, and buffers (RoPE's inv_freq, not in a state dict) that
+    compute: its log-probs are the one-process learner's policy's."""
     load, _ = ranks
     got = load("train", 0)
     policy = got["policy"]
-    assert not any(hasattr(p, "full_tensor") for p in policy.parameters())  # plain tensors, not shards
+    assert not any(hasattr(p, "full_tensor") or p.is_meta for p in [*policy.parameters(), *policy.buffers()])
     assert_weights_match({k: v for k, v in policy.state_dict().items()}, got["weights"])
+    single = one_process()
+    for _ in range(2):
+        sharded_ranks.iterate(single, sharded_ranks.three_groups())
+    assert torch.allclose(got["policy_logprobs"], sharded_ranks.response_logprobs(single.policy), atol=1e-5)
 
 
 def test_a_rank_without_groups_still_trains_with_the_others(ranks):

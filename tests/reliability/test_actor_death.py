@@ -55,7 +55,8 @@ def test_whole_loop_survives_a_rollout_actor_death(local_ray, toy_cache, tmp_pat
     from policy.tokenizer import load_tokenizer
     from qsgrpo.config import JobConfig
     from qsgrpo.loop import train
-    from services.ray_backend import RayLearner, RayRollouts
+    from services.ray_backend import RayRollouts
+    from services.ray_learner import RayLearner
 
     model_dir = str(Path(toy_cache) / "tiny" / "model")
     job = JobConfig.model_validate({

@@ -43,6 +43,8 @@ def _locs(reply) -> list[tuple]:
     ({"ray": {"placement_timeout_s": 0}}, ("body", "ray", "placement_timeout_s"), "greater_than_equal"),
     ({"ray": {"placement_timeout_s": 0.5}}, ("body", "ray", "placement_timeout_s"), "int_from_float"),  # Ray waits in whole seconds
     ({"ray": {"placement_strategy": "ANYWHERE"}}, ("body", "ray", "placement_strategy"), "literal_error"),
+    ({"ray": {"learner_workers": 2}}, ("body", "ray"), "value_error"),  # several learner ranks need backend ray
+    ({"ray": {"backend": "ray", "learner_workers": 0}}, ("body", "ray", "learner_workers"), "greater_than_equal"),
 ])
 def test_malformed_config_is_422_naming_the_field(live, body, loc, kind):
     with live.client() as client:

@@ -1,4 +1,4 @@
-"""RayRollouts and RayLearner (services/ray_backend.py) on a local Ray cluster, with real in-process
+"""RayRollouts and RayLearner (services/ray_backend.py, services/ray_learner.py) on a local Ray cluster, with real in-process
 vLLM engines inside the rollout actors (issue 5, items 1 and 2).
 
 Setup, once for the module: a tiny random Llama (policy.toymodel preset "tiny") with the toy
@@ -35,8 +35,9 @@ from buffer.memory import MemoryBuffer
 from driving.rewards import HQ_THRESHOLD, get_reward
 from qsgrpo.config import JobConfig
 from tests.killers import KillWhenBusy
-from services.ray_backend import (RayLearner, RayRollouts, actor_side_buffer, buffer_options, shard_bounds, shard_seed,
+from services.ray_backend import (RayRollouts, actor_side_buffer, buffer_options, shard_bounds, shard_seed,
                                   shared_buffer)
+from services.ray_learner import RayLearner
 from services.wire import from_wire
 
 JOB = {"name": "raytest", "mode": "qs_grpo", "benchmark": "navsim", "seed": 7, "iterations": 1, "evaluate": False,
@@ -360,6 +361,52 @@ def registered(name: str) -> bool:
         return True
     except ValueError:
         return False
+
+
+def test_two_learner_ranks_run_the_loop_and_train_as_one_learner(rollouts, local_ray, job, policy_dir, tokenizer,
+                                                                 samples, tmp_path):
+    """ray.learner_workers = 2: two learner actors in one gloo group (learner.sharded) run the loop
+    over the rollout actors (the weights they push are rank 0's gather, the checkpoint a whole
+    one-process state), and a further update of theirs equals a one-process learner's resumed from
+    that checkpoint (tests/learner/test_sharded.py has the finer cases)."""
+    import json
+
+    from learner.learner import TrainGroup
+    from qsgrpo.checkpoint import latest_checkpoint, load_checkpoint
+    from qsgrpo.local import build_learner
+    from qsgrpo.loop import train
+
+    trained = job.model_copy(update={"out_dir": str(tmp_path), "optim": job.optim.model_copy(update={"lr": 1e-3})})
+    sharded = trained.model_copy(update={"ray": job.ray.model_copy(update={"backend": "ray", "learner_workers": 2})})
+    learner = RayLearner(sharded, policy_dir)
+    try:
+        assert [ray.get_actor(f"{job.name}-learner{suffix}") for suffix in ("", "-1")]
+        rollouts.push_weights(learner.export_weights(), learner.version)
+        rollouts.buffer.clear()
+        for s in samples:  # the teacher's responses: advantages that move the weights (as above)
+            rollouts.buffer.offer(teacher_entry(s, tokenizer, job))
+        assert train(sharded, rollouts, learner, samples, tokenizer) == {"state": "succeeded", "step": 1}
+        assert learner.version == 1 and rollouts.versions() == [1, 1]
+        row = json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[-1])
+        assert row["steps_taken"] == 1 and row["groups"] == job.data.samples_per_iteration
+        pushed = from_wire(ray.get(learner.export_weights()))
+        assert engine_gap(policy_dir, pushed, rollouts.rollout(samples[:2], 1)[0]) < 1e-4
+
+        local = build_learner(trained, policy_dir)  # one process, resumed from the group's checkpoint
+        load_checkpoint(latest_checkpoint(tmp_path), local)
+        assert local.version == 1 and local.step == 1
+        assert all(torch.equal(pushed[name], value) for name, value in local.export_weights().items())
+        gen = torch.Generator().manual_seed(0)
+        ids = lambda n: torch.randint(8, 500, (n,), generator=gen).tolist()
+        groups = [TrainGroup(ids(12), [ids(5), ids(9), ids(3)], [0.1, 1.4, 0.6], 1) for _ in range(3)]
+        got = learner.update(groups, None, learner.ref_logprobs(groups))
+        want = local.update(groups, None, local.ref_logprobs(groups))
+        for key in ("loss", "grad_norm", "kl_mean", "ratio_mean", "tokens", "groups", "step", "version"):
+            assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-6), key
+        after = from_wire(ray.get(learner.export_weights()))
+        assert all(torch.allclose(after[name], value, atol=1e-5) for name, value in local.export_weights().items())
+    finally:
+        learner.close()
 
 
 def test_a_job_learner_starts_before_its_rollout_actors_and_its_failure_is_raised(local_ray, job, tmp_path,

@@ -35,6 +35,7 @@ def state_of(name: str) -> list[str]:
 
 
 def test_bundles_follow_the_ray_section_and_an_actor_without_resources_gets_none(local_ray):
+    """Learner ranks first (one bundle each), then the rollout actors."""
     placement = JobPlacement(job("shape", rollout_actors=2, cpus_per_actor=0.5, gpus_per_actor=0, learner_cpus=0.25),
                              "shape")
     try:
@@ -53,6 +54,13 @@ def test_bundles_follow_the_ray_section_and_an_actor_without_resources_gets_none
         assert bare.options(1) == bare.options(2) == {}  # placed as before, outside the group
     finally:
         bare.remove()
+    ranks = JobPlacement(job("ranks", rollout_actors=1, cpus_per_actor=0.5, learner_cpus=0.25, learner_workers=3),
+                         "ranks")  # not waited for: only the roles' order is checked
+    try:
+        assert ranks.bundles == [{"CPU": 0.25}] * 3 + [{"CPU": 0.5}] and ranks.learners == 3
+        assert [ranks.options(role)["scheduling_strategy"].placement_group_bundle_index for role in range(4)] == [0, 1, 2, 3]
+    finally:
+        ranks.remove()
     nothing = JobPlacement(job("nothing", rollout_actors=1, cpus_per_actor=0, learner_cpus=0), "nothing")
     assert nothing.group is None and nothing.options(0) == {} and nothing.options(1) == {}
     nothing.wait()  # nothing to place: returns at once

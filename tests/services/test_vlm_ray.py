@@ -14,7 +14,8 @@ from tests.vlm_policy import assert_learner_matches_engine
 def test_ray_rollout_actors_send_a_vlms_frames_and_its_learner_reads_them(local_ray, vlm_policy, tmp_path):
     from learner.model import vlm_processor
     from qsgrpo.loop import to_train_group
-    from services.ray_backend import RayLearner, RayRollouts
+    from services.ray_backend import RayRollouts
+    from services.ray_learner import RayLearner
 
     model_dir, samples = vlm_policy
     job = JobConfig.model_validate({
@@ -34,7 +35,8 @@ def test_ray_rollout_actors_send_a_vlms_frames_and_its_learner_reads_them(local_
             assert group.images == frames == tuple(sample.input.frames) and tuple(group.prompt_ids) == prefix
         train = [to_train_group(g) for g in groups]
         # the reference is the policy the engines hold (version 0)
-        assert_learner_matches_engine(groups, ray.get(learner.ref_logprobs(train)))
+        shares = ray.get(learner.ref_logprobs(train))  # one list per learner rank (here one), in group order
+        assert_learner_matches_engine(groups, [rows for share in shares for rows in share])
     finally:
         rollouts.close()
         learner.close()
