@@ -368,7 +368,8 @@ def test_two_learner_ranks_run_the_loop_and_train_as_one_learner(rollouts, local
     """ray.learner_workers = 2: two learner actors in one gloo group (learner.sharded) run the loop
     over the rollout actors (the weights they push are rank 0's gather, the checkpoint a whole
     one-process state), and a further update of theirs equals a one-process learner's resumed from
-    that checkpoint (tests/learner/test_sharded.py has the finer cases)."""
+    that checkpoint (tests/learner/test_sharded.py has the finer cases); a killed rank fails the
+    next update at once."""
     import json
 
     from learner.learner import TrainGroup
@@ -405,6 +406,16 @@ def test_two_learner_ranks_run_the_loop_and_train_as_one_learner(rollouts, local
             assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-6), key
         after = from_wire(ray.get(learner.export_weights()))
         assert all(torch.allclose(after[name], value, atol=1e-5) for name, value in local.export_weights().items())
+
+        # a dead rank fails the next call at once: rank 0's collective sees its peer's socket close
+        # (gloo), so nothing waits for the group's 600 s timeout
+        from ray.exceptions import RayActorError
+
+        ray.kill(learner.actors[1])
+        started = time.monotonic()
+        with pytest.raises(RayActorError):
+            learner.update(groups, None, learner.ref_logprobs(groups))
+        assert time.monotonic() - started < 30
     finally:
         learner.close()
 
