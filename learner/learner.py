@@ -99,8 +99,11 @@ class LearnerSettings:
     clip_eps: float = 0.2
     beta: float = 0.001
     adv_eps: float = 1e-4
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"  # of the passes; weights and AdamW stay float32
 
     def __post_init__(self):
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
         if self.schedule not in ("constant", "cosine"):
             raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         if self.total_steps < 1 or self.updates_per_iteration < 1 or not 0 <= self.warmup_ratio <= 1:
@@ -166,11 +169,12 @@ class Learner:
             batch = collate(prefixes, group.responses, self.pad_id)
         return batch.to(self.device)
 
-    @staticmethod
-    def _logprobs(model: torch.nn.Module, batch: Batch | GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        if isinstance(batch, GroupBatch):
-            return group_logprobs(model, batch)
-        return continuation_logprobs(model, batch)
+    def _logprobs(self, model: torch.nn.Module, batch: Batch | GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """One teacher-forced pass, in `compute_dtype` (bfloat16: autocast; the log-softmax is float32)."""
+        if self.settings.compute_dtype == "float32":
+            return teacher_forced_pass(model, batch)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16):
+            return teacher_forced_pass(model, batch)
 
     def _batches(self, groups: Sequence[TrainGroup], keep: bool) -> list[Batch | GroupBatch]:
         """Each group's `_batch`, reused from the last call if that was over the same groups (by
@@ -347,6 +351,13 @@ class Learner:
     def _load_tensor_state(self, model: dict, optimizer: dict) -> None:
         self.policy.load_state_dict(model)
         self.optimizer.load_state_dict(optimizer)
+
+
+def teacher_forced_pass(model: torch.nn.Module, batch: Batch | GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log-probs (B, T), mask) of a batch: a group's prompt once (`GroupBatch`) or padded rows."""
+    if isinstance(batch, GroupBatch):
+        return group_logprobs(model, batch)
+    return continuation_logprobs(model, batch)
 
 
 def module_copy(model: torch.nn.Module, device: torch.device | str) -> torch.nn.Module:

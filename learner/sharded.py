@@ -35,7 +35,7 @@ import torch
 import torch.distributed as dist
 
 from learner.algos import merge_stats, policy_loss
-from learner.learner import Learner, LearnerSettings, TrainGroup
+from learner.learner import Learner, LearnerSettings, TrainGroup, teacher_forced_pass
 
 
 class _Passes(torch.nn.Module):
@@ -47,23 +47,27 @@ class _Passes(torch.nn.Module):
         self.inner = inner
 
     def forward(self, batch):
-        return Learner._logprobs(self.inner, batch)
+        return teacher_forced_pass(self.inner, batch)
 
 
 PREFIX = "inner."
 
 
-def shard(model: torch.nn.Module, mesh) -> _Passes:
+def shard(model: torch.nn.Module, mesh, compute_dtype: str = "float32") -> _Passes:
     """`model` sharded in place over `mesh`: one unit per module of a class in `_no_split_modules`,
-    the rest in the root unit; returns the root, whose forward(batch) gives (log-probs, mask)."""
-    from torch.distributed.fsdp import fully_shard
+    the rest in the root unit; returns the root, whose forward(batch) gives (log-probs, mask).
+    `compute_dtype` bfloat16: FSDP gathers the parameters for each pass as bfloat16 copies (the
+    shards, their gradients and the gradient reduction stay float32)."""
+    from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
+    policy = MixedPrecisionPolicy(param_dtype=torch.bfloat16 if compute_dtype == "bfloat16" else None,
+                                  reduce_dtype=torch.float32)
     units = set(getattr(model, "_no_split_modules", None) or ())
     for module in model.modules():
         if type(module).__name__ in units:
-            fully_shard(module, mesh=mesh)
+            fully_shard(module, mesh=mesh, mp_policy=policy)
     root = _Passes(model)
-    fully_shard(root, mesh=mesh)
+    fully_shard(root, mesh=mesh, mp_policy=policy)
     return root
 
 
@@ -90,7 +94,8 @@ class ShardedLearner(Learner):
         self._model_class, self._config = type(policy), policy.config
         self._names = [name for name, _ in policy.named_parameters()]  # the optimiser's parameter order
         reference.eval().requires_grad_(False)
-        self._passes = {id(policy): shard(policy, mesh), id(reference): shard(reference, mesh)}
+        dtype = (settings or LearnerSettings()).compute_dtype
+        self._passes = {id(policy): shard(policy, mesh, dtype), id(reference): shard(reference, mesh, dtype)}
         super().__init__(policy, reference, pad_id, settings, version, processor)
         self._round = None  # (n groups, padding passes, padding batch) of the update in progress
 

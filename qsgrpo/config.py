@@ -69,8 +69,13 @@ class OptimConfig(_Section):
         "auto", description="Where the learner keeps policy and reference: auto takes a CUDA GPU where the learner's "
                             "process sees one (in a Ray job only with ray.learner_gpus > 0, the GPUs Ray gave it; "
                             "a local job shares its GPU with its engine, which takes engine.gpu_memory_utilization "
-                            "of it), else the CPU. The learner trains in float32; its checkpoints and the weights "
-                            "it sends the engines are CPU copies.")
+                            "of it), else the CPU. Its checkpoints and the weights it sends the engines are CPU "
+                            "copies.")
+    compute_dtype: Literal["float32", "bfloat16"] = Field(
+        "float32", description="The dtype the learner's passes compute in. Weights, gradients, AdamW state and the "
+                               "gradient reduction between learner ranks stay float32 (mixed precision: autocast in "
+                               "one process, FSDP's param dtype over ray.learner_workers ranks); bfloat16 halves "
+                               "activation memory and runs at GPU tensor-core speed.")
 
 
 class BufferConfig(_Section):

@@ -78,7 +78,7 @@ def learner_settings(job: JobConfig):
     return LearnerSettings(lr=o.lr, warmup_ratio=o.warmup_ratio, total_steps=job.iterations * o.updates_per_iteration,
                            max_grad_norm=o.max_grad_norm, weight_decay=o.weight_decay,
                            updates_per_iteration=o.updates_per_iteration, clip_eps=o.clip_eps, beta=o.beta,
-                           adv_eps=o.adv_eps)
+                           adv_eps=o.adv_eps, compute_dtype=o.compute_dtype)
 
 
 def learner_device(job: JobConfig):

@@ -71,6 +71,18 @@ def run(rank: int, world: int, port: int, out: str) -> None:
         before = guarded.export_weights()
         skipped = guarded.update(groups, None, ref)
         save("nan", {"metrics": skipped, "before": before, "after": guarded.export_weights(), "step": guarded.step})
+        # bfloat16 passes over float32 shards (FSDP's mixed precision)
+        mixed = make(compute_dtype="bfloat16")
+        from tests.learner.test_learner import linear_output_dtypes
+
+        seen, handles = linear_output_dtypes(mixed.policy)
+        metrics = iterate(mixed, three_groups())
+        for handle in handles:
+            handle.remove()
+        moments = [v for state in mixed.optimizer.state.values() for k, v in state.items() if k != "step"]
+        save("bf16", {"metrics": metrics, "seen": set(seen), "weights": mixed.export_weights(),
+                      "param_dtypes": {p.dtype for p in mixed.policy.parameters()},
+                      "moment_dtypes": {m.dtype for m in moments}})
         # a one-process state (tied embeddings) loaded into the group, then one more iteration; as on
         # a resume, policy and reference start from the SFT weights (seed 2) and the state moves the policy
         state = torch.load(os.path.join(out, "one_process_state.pt"), weights_only=True)

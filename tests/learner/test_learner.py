@@ -330,3 +330,37 @@ def test_bad_inputs_are_rejected():
         learner.update(groups, old[:1], learner.ref_logprobs(groups))
     with pytest.raises(ValueError):
         learner.update(groups, [o[:, :-1] for o in old], learner.ref_logprobs(groups))
+
+
+def linear_output_dtypes(model) -> tuple[list, list]:
+    """The dtype of every Linear's output, recorded while the hooks (returned too) are on."""
+    seen, handles = [], []
+    for module in model.modules():
+        if isinstance(module, torch.nn.Linear):
+            handles.append(module.register_forward_hook(lambda m, args, out: seen.append(out.dtype)))
+    return seen, handles
+
+
+def test_bfloat16_compute_keeps_float32_weights_and_optimiser_state():
+    """optim.compute_dtype bfloat16: the passes' matmuls run in bfloat16 (autocast), the weights,
+    their gradients and AdamW's moments stay float32, the log-probs come out float32 and near the
+    float32 learner's, and the first step's ratio is exactly 1 (old log-probs from the same pass)."""
+    exact, mixed = make_learner(lr=2e-3), make_learner(lr=2e-3, compute_dtype="bfloat16")
+    groups = groups_of()
+    seen, handles = linear_output_dtypes(mixed.reference)
+    ref = mixed.ref_logprobs(groups)
+    assert seen and set(seen) == {torch.bfloat16}
+    for h in handles:
+        h.remove()
+    assert all(r.dtype == torch.float32 for r in ref)
+    gap = max(float((a - b).abs().max()) for a, b in zip(ref, exact.ref_logprobs(groups)))
+    assert 0 < gap < 0.1  # bfloat16 rounding, not another model
+    before = response_logprob(mixed.policy, groups[0], 0)
+    metrics = mixed.update(groups, None, ref)
+    assert metrics["steps_taken"] == 1 and metrics["first_step_ratio_dev"] == 0.0
+    assert response_logprob(mixed.policy, groups[0], 0) > before  # reward 1.0 rises, as in float32
+    assert all(p.dtype == torch.float32 for p in mixed.policy.parameters())
+    moments = [v for state in mixed.optimizer.state.values() for k, v in state.items() if k != "step"]
+    assert moments and all(m.dtype == torch.float32 for m in moments)
+    with pytest.raises(ValueError, match="compute_dtype"):
+        LearnerSettings(compute_dtype="float16")

@@ -138,3 +138,25 @@ def test_a_one_process_checkpoint_resumes_on_two_ranks(ranks):
         assert_metrics_match(got["metrics"], expected)
     assert_weights_match(load("resumed", 0)["weights"], resumed.export_weights())
     assert not math.isnan(expected["loss"])
+
+
+def test_bfloat16_passes_over_float32_shards(ranks):
+    """compute_dtype bfloat16: FSDP gathers bfloat16 copies for the passes (every Linear computes in
+    bfloat16) while the shards, AdamW's moments and the gathered weights stay float32; the step is
+    the float32 one up to bfloat16 rounding (measured: gradient norm 4e-4 apart, relative)."""
+    load, _ = ranks
+    single = one_process()
+    start = {k: v.clone() for k, v in single.export_weights().items()}
+    expected = sharded_ranks.iterate(single, sharded_ranks.three_groups())
+    for rank in range(WORLD):
+        got = load("bf16", rank)
+        assert got["seen"] == {torch.bfloat16}
+        assert got["param_dtypes"] == got["moment_dtypes"] == {torch.float32}
+        assert got["metrics"]["steps_taken"] == 1 and got["metrics"]["first_step_ratio_dev"] == 0.0
+        assert got["metrics"]["grad_norm"] == pytest.approx(expected["grad_norm"], rel=5e-3)
+        assert got["metrics"]["grad_norm"] != expected["grad_norm"]  # rounded otherwise: bfloat16 was used
+    weights, exact = load("bf16", 0)["weights"], single.export_weights()
+    assert {w.dtype for w in weights.values()} == {torch.float32}
+    moved = torch.cat([(weights[k] - start[k]).flatten() for k in start])
+    wanted = torch.cat([(exact[k] - start[k]).flatten() for k in start])
+    assert float(torch.nn.functional.cosine_similarity(moved, wanted, dim=0)) > 0.9

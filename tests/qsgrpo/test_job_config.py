@@ -47,3 +47,14 @@ def test_a_toy_engine_cannot_be_longer_than_the_toy_model():
     assert JobConfig.model_validate({"engine": {"max_model_len": 1024}}).engine.max_model_len == 1024
     own = {"policy": {"model_path": "models/sft"}, "data": {"hard_split": "h.jsonl"}, "engine": {"max_model_len": 4096}}
     assert JobConfig.model_validate(own).engine.max_model_len == 4096  # an own model's length is its own
+
+
+def test_the_learner_takes_its_compute_dtype_and_several_ranks_only_on_ray():
+    from qsgrpo.local import learner_settings
+
+    assert learner_settings(JobConfig.model_validate({})).compute_dtype == "float32"
+    assert learner_settings(JobConfig.model_validate({"optim": {"compute_dtype": "bfloat16"}})).compute_dtype == "bfloat16"
+    with pytest.raises(ValidationError, match="ray.learner_workers = 2 needs ray.backend = 'ray'") as refused:
+        JobConfig.model_validate({"ray": {"learner_workers": 2}})
+    assert [e["loc"] for e in refused.value.errors()] == [("ray",)]
+    assert JobConfig.model_validate({"ray": {"backend": "ray", "learner_workers": 2}}).ray.learner_workers == 2
