@@ -238,17 +238,10 @@ class Learner:
         lr = self.optimizer.param_groups[0]["lr"]
         losses, stats = [], []
         for item in prepared:
-            batch, old, ref, adv = item
-            logp, mask = self._logprobs(self.policy, batch)
-            captured = old is None
-            if captured:  # no optimiser step yet: this forward pass runs under pi_old
-                old = logp.detach()
-            # a non-finite old/ref log-prob or advantage can leave the loss finite (a clipped or
-            # zero-weighted term) and still say nothing true: the step is skipped, not taken.
-            if not ((captured or torch.isfinite(old[mask]).all()) and torch.isfinite(ref[mask]).all()
-                    and torch.isfinite(adv).all()):
+            logp, mask, old, captured, finite = self._policy_pass(item)
+            if not finite:
                 return self._skip(lr, "inputs")
-            loss, group_stats = policy_loss(logp, old, ref, adv, mask, s.clip_eps, s.beta)
+            loss, group_stats = policy_loss(logp, old, item[2], item[3], mask, s.clip_eps, s.beta)
             if not torch.isfinite(loss):  # a non-finite forward pass lands here, captured or not
                 return self._skip(lr, "loss")
             if captured:
@@ -265,6 +258,20 @@ class Learner:
         merged = {k: float(v) for k, v in merge_stats(stats).items()}
         return {"skipped": False, "loss": float(torch.stack(losses).mean()),
                 "grad_norm": float(grad_norm), "lr": lr, **merged}
+
+    def _policy_pass(self, item) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, bool, bool]:
+        """The policy's pass over one prepared group [batch, old, ref, advantages]: (log-probs, mask,
+        old log-probs, whether they were captured from this pass, whether the inputs are finite)."""
+        batch, old, ref, adv = item
+        logp, mask = self._logprobs(self.policy, batch)
+        captured = old is None
+        if captured:  # no optimiser step yet: this forward pass runs under pi_old
+            old = logp.detach()
+        # a non-finite old/ref log-prob or advantage can leave the loss finite (a clipped or
+        # zero-weighted term) and still say nothing true: the step is skipped, not taken.
+        finite = ((captured or torch.isfinite(old[mask]).all()) and torch.isfinite(ref[mask]).all()
+                  and torch.isfinite(adv).all())
+        return logp, mask, old, captured, bool(finite)
 
     def _skip(self, lr: float, reason: str) -> dict:
         """The NaN/inf guard: drop this step's gradients, leave weights and schedule untouched."""

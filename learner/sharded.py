@@ -149,14 +149,9 @@ class ShardedLearner(Learner):
         bad_inputs = bad_loss = False
         results = []  # (loss, stats) of this rank's groups with a finite loss
         for item in prepared:
-            batch, old, ref, adv = item
-            logp, mask = self._logprobs(self.policy, batch)
-            captured = old is None
-            if captured:  # no optimiser step yet: this forward pass runs under pi_old
-                old = logp.detach()
-            bad_inputs |= not ((captured or torch.isfinite(old[mask]).all()) and torch.isfinite(ref[mask]).all()
-                               and torch.isfinite(adv).all())
-            loss, group_stats = policy_loss(logp, old, ref, adv, mask, s.clip_eps, s.beta)
+            logp, mask, old, captured, finite = self._policy_pass(item)
+            bad_inputs |= not finite
+            loss, group_stats = policy_loss(logp, old, item[2], item[3], mask, s.clip_eps, s.beta)
             if torch.isfinite(loss):
                 if captured:
                     item[1] = old
