@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import datetime
 import os
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
@@ -30,6 +31,32 @@ def three_groups():
 def make(seed=0, tied=False, **settings):
     policy = tiny_llama(seed, tied)
     return ShardedLearner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**{**SETTINGS, **settings}))
+
+
+def make_vlm(**settings):
+    from tests.learner.tiny_vlm import processor, tiny_qwen2_vl
+
+    policy = tiny_qwen2_vl()
+    return ShardedLearner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**{**SETTINGS, **settings}),
+                          processor=processor())
+
+
+def vlm_groups(out: str):
+    """Two groups with their own frames (written by the test beforehand, `write_vlm_frames`)."""
+    from learner.learner import TrainGroup
+    from tests.learner.test_learner_vlm import PROMPT, RESPONSES
+
+    frames = [tuple(sorted(str(f) for f in (Path(out) / f"frames{i}").iterdir())) for i in range(2)]
+    return [TrainGroup(PROMPT, RESPONSES, [1.0, 0.0], images=frames[0]),
+            TrainGroup(PROMPT, RESPONSES[::-1], [0.3, 0.9], images=frames[1])]
+
+
+def write_vlm_frames(out: str) -> None:
+    from tests.learner.tiny_vlm import write_frames
+
+    for i in range(2):
+        (Path(out) / f"frames{i}").mkdir()
+        write_frames(Path(out) / f"frames{i}", 2, seed=i)
 
 
 def response_logprobs(model) -> torch.Tensor:
@@ -83,6 +110,9 @@ def run(rank: int, world: int, port: int, out: str) -> None:
         save("bf16", {"metrics": metrics, "seen": set(seen), "weights": mixed.export_weights(),
                       "param_dtypes": {p.dtype for p in mixed.policy.parameters()},
                       "moment_dtypes": {m.dtype for m in moments}})
+        # a VLM (tiny Qwen2-VL): each rank's group with its frames
+        vlm = make_vlm()
+        save("vlm", {"metrics": iterate(vlm, vlm_groups(out)), "weights": vlm.export_weights()})
         # a one-process state (tied embeddings) loaded into the group, then one more iteration; as on
         # a resume, policy and reference start from the SFT weights (seed 2) and the state moves the policy
         state = torch.load(os.path.join(out, "one_process_state.pt"), weights_only=True)

@@ -39,9 +39,10 @@ def ranks(tmp_path_factory):
     resumed = one_process(seed=2, tied=True)  # the one-process run the group resumes (scenario "resumed")
     sharded_ranks.iterate(resumed, sharded_ranks.three_groups())
     torch.save(resumed.state(), out / "one_process_state.pt")
+    sharded_ranks.write_vlm_frames(str(out))
     mp.spawn(sharded_ranks.run, args=(WORLD, free_port(), str(out)), nprocs=WORLD)
     load = lambda name, rank: torch.load(out / f"{name}-rank{rank}.pt", weights_only=False)
-    return load, resumed
+    return load, resumed, str(out)
 
 
 def assert_metrics_match(sharded: dict, single: dict):
@@ -64,7 +65,7 @@ def test_shares_are_contiguous_and_as_equal_as_possible(n, expected):
 
 def test_two_ranks_train_as_one_process(ranks):
     """Uneven shares (2 + 1 groups): the same metrics every iteration and the same weights after two."""
-    load, _ = ranks
+    load, *_ = ranks
     single = one_process()
     expected = [sharded_ranks.iterate(single, sharded_ranks.three_groups()) for _ in range(2)]
     for rank in range(WORLD):
@@ -79,7 +80,7 @@ def test_two_ranks_train_as_one_process(ranks):
 
 def test_rank_zero_state_has_the_one_process_format(ranks):
     """Optimiser state keyed by parameter index, as Learner.state() writes it; scheduler and counters equal."""
-    load, _ = ranks
+    load, *_ = ranks
     single = one_process()
     for _ in range(2):
         sharded_ranks.iterate(single, sharded_ranks.three_groups())
@@ -98,7 +99,7 @@ def test_rank_zero_state_has_the_one_process_format(ranks):
 def test_cpu_policy_is_the_whole_trained_model_and_runs(ranks):
     """Plain tensors, the trained weights, and buffers (RoPE's inv_freq, not in a state dict) that
     compute: its log-probs are the one-process learner's policy's."""
-    load, _ = ranks
+    load, *_ = ranks
     got = load("train", 0)
     policy = got["policy"]
     assert not any(hasattr(p, "full_tensor") or p.is_meta for p in [*policy.parameters(), *policy.buffers()])
@@ -111,7 +112,7 @@ def test_cpu_policy_is_the_whole_trained_model_and_runs(ranks):
 
 def test_a_rank_without_groups_still_trains_with_the_others(ranks):
     """One group over two ranks: rank 1 only runs padding passes, and the step is the group's."""
-    load, _ = ranks
+    load, *_ = ranks
     single = one_process()
     expected = sharded_ranks.iterate(single, groups_of()[:1])
     for rank in range(WORLD):
@@ -120,7 +121,7 @@ def test_a_rank_without_groups_still_trains_with_the_others(ranks):
 
 
 def test_a_non_finite_input_on_one_rank_skips_the_step_on_every_rank(ranks):
-    load, _ = ranks
+    load, *_ = ranks
     for rank in range(WORLD):
         got = load("nan", rank)
         assert got["metrics"]["steps_skipped"] == 1 and got["metrics"]["skipped_nonfinite_inputs"] == 1
@@ -130,7 +131,7 @@ def test_a_non_finite_input_on_one_rank_skips_the_step_on_every_rank(ranks):
 
 def test_a_one_process_checkpoint_resumes_on_two_ranks(ranks):
     """Tied embeddings; the group starts from the SFT weights, one step behind the state it loads."""
-    load, resumed = ranks
+    load, resumed, _ = ranks
     expected = sharded_ranks.iterate(resumed, sharded_ranks.three_groups())
     for rank in range(WORLD):
         got = load("resumed", rank)
@@ -144,7 +145,7 @@ def test_bfloat16_passes_over_float32_shards(ranks):
     """compute_dtype bfloat16: FSDP gathers bfloat16 copies for the passes (every Linear computes in
     bfloat16) while the shards, AdamW's moments and the gathered weights stay float32; the step is
     the float32 one up to bfloat16 rounding (measured: gradient norm 4e-4 apart, relative)."""
-    load, _ = ranks
+    load, *_ = ranks
     single = one_process()
     start = {k: v.clone() for k, v in single.export_weights().items()}
     expected = sharded_ranks.iterate(single, sharded_ranks.three_groups())
@@ -160,3 +161,18 @@ def test_bfloat16_passes_over_float32_shards(ranks):
     moved = torch.cat([(weights[k] - start[k]).flatten() for k in start])
     wanted = torch.cat([(exact[k] - start[k]).flatten() for k in start])
     assert float(torch.nn.functional.cosine_similarity(moved, wanted, dim=0)) > 0.9
+
+
+def test_a_vlm_trains_on_two_ranks_as_in_one_process(ranks):
+    """A tiny Qwen2-VL, one group with its frames per rank: its vision blocks and decoder layers are
+    FSDP units, the root holds the rest, and the step is the one-process VLM learner's."""
+    load, _, out = ranks
+    from learner.learner import Learner
+    from tests.learner.tiny_vlm import processor, tiny_qwen2_vl
+
+    policy = tiny_qwen2_vl()
+    single = Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**sharded_ranks.SETTINGS), processor=processor())
+    expected = sharded_ranks.iterate(single, sharded_ranks.vlm_groups(out))
+    for rank in range(WORLD):
+        assert_metrics_match(load("vlm", rank)["metrics"], expected)
+    assert_weights_match(load("vlm", 0)["weights"], single.export_weights())
