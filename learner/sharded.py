@@ -2,8 +2,8 @@
 
 `ShardedLearner` is a `learner.learner.Learner` in each rank of an initialised torch.distributed
 process group (gloo on CPUs, NCCL on GPUs). Policy and reference are sharded with `fully_shard`
-(every module class the model names in `_no_split_modules`, its decoder layers and vision blocks,
-is a unit; the root unit holds the rest: embeddings, final norm, head), AdamW holds only the local
+(each decoder layer of the language model is a unit, `units_of`; the root unit holds the rest:
+embeddings, final norm, head, a VLM's vision tower), AdamW holds only the local
 shards, so a policy and its optimiser state that do not fit one device fit the group.
 
 Contracts (on top of the Learner's):
@@ -29,6 +29,7 @@ Contracts (on top of the Learner's):
 """
 from __future__ import annotations
 
+import copy
 from typing import Sequence
 
 import torch
@@ -40,33 +41,54 @@ from learner.learner import Learner, LearnerSettings, TrainGroup, teacher_forced
 
 class _Passes(torch.nn.Module):
     """The FSDP root around a model: its forward is one teacher-forced pass, so the root unit's
-    parameters (those in no decoder-layer unit) are gathered around the whole pass."""
+    parameters (those in no decoder-layer unit) are gathered around the whole pass.
 
-    def __init__(self, inner: torch.nn.Module):
+    With grad on, the pass's log-probs get `0 * sum(root parameters)` added: the same values, but
+    every root parameter gets a gradient (0 where the pass did not use it, e.g. a VLM's vision
+    tower on a group without frames), so every rank reduce-scatters the same tensors whatever its
+    share holds."""
+
+    def __init__(self, inner: torch.nn.Module, root_names: Sequence[str]):
         super().__init__()
         self.inner = inner
+        self.root_names = list(root_names)
 
     def forward(self, batch):
-        return teacher_forced_pass(self.inner, batch)
+        logp, mask = teacher_forced_pass(self.inner, batch)
+        if torch.is_grad_enabled() and self.root_names:
+            touched = [self.inner.get_parameter(name) for name in self.root_names]
+            logp = logp + 0.0 * sum(p.sum() for p in touched if p.requires_grad)
+        return logp, mask
 
 
 PREFIX = "inner."
 
 
+def units_of(model: torch.nn.Module) -> list[torch.nn.Module]:
+    """The modules that are FSDP units of their own: those of a class in `_no_split_modules`
+    inside the language model (`get_decoder()`), which every pass runs once each. A VLM's vision
+    blocks stay in the root unit: a group without frames does not run them, and a unit that one
+    rank runs and another does not would desynchronise the ranks' collectives."""
+    classes = set(getattr(model, "_no_split_modules", None) or ())
+    decoder = model.get_decoder() if hasattr(model, "get_decoder") else model
+    return [m for m in decoder.modules() if type(m).__name__ in classes]
+
+
 def shard(model: torch.nn.Module, mesh, compute_dtype: str = "float32") -> _Passes:
-    """`model` sharded in place over `mesh`: one unit per module of a class in `_no_split_modules`,
-    the rest in the root unit; returns the root, whose forward(batch) gives (log-probs, mask).
+    """`model` sharded in place over `mesh`: one unit per module of `units_of(model)`, the rest in
+    the root unit; returns the root, whose forward(batch) gives (log-probs, mask).
     `compute_dtype` bfloat16: FSDP gathers the parameters for each pass as bfloat16 copies (the
     shards, their gradients and the gradient reduction stay float32)."""
     from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
     policy = MixedPrecisionPolicy(param_dtype=torch.bfloat16 if compute_dtype == "bfloat16" else None,
                                   reduce_dtype=torch.float32)
-    units = set(getattr(model, "_no_split_modules", None) or ())
-    for module in model.modules():
-        if type(module).__name__ in units:
-            fully_shard(module, mesh=mesh, mp_policy=policy)
-    root = _Passes(model)
+    units = units_of(model)
+    in_units = {id(p) for unit in units for p in unit.parameters()}
+    root_names = [name for name, p in model.named_parameters() if id(p) not in in_units]
+    for module in units:
+        fully_shard(module, mesh=mesh, mp_policy=policy)
+    root = _Passes(model, root_names)
     fully_shard(root, mesh=mesh, mp_policy=policy)
     return root
 
@@ -92,6 +114,7 @@ class ShardedLearner(Learner):
         device = next(policy.parameters()).device
         mesh = init_device_mesh(device.type, (self.world,))
         self._model_class, self._config = type(policy), policy.config
+        self._generation_config = copy.deepcopy(getattr(policy, "generation_config", None))
         self._names = [name for name, _ in policy.named_parameters()]  # the optimiser's parameter order
         reference.eval().requires_grad_(False)
         dtype = (settings or LearnerSettings()).compute_dtype
@@ -194,6 +217,8 @@ class ShardedLearner(Learner):
         from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict
 
         model = self._full_model_state()
+        if not self.optimizer.state:  # before the first step: torch's getter would take a step at lr 0 to fill it
+            return model, (copy.deepcopy(self.optimizer.state_dict()) if self.rank == 0 else {})
         full = get_optimizer_state_dict(self._passes[id(self.policy)], self.optimizer,
                                         options=StateDictOptions(full_state_dict=True, cpu_offload=True))
         if self.rank != 0:
@@ -210,6 +235,9 @@ class ShardedLearner(Learner):
 
         root, options = self._passes[id(self.policy)], StateDictOptions(full_state_dict=True)
         set_model_state_dict(root, {PREFIX + name: tensor for name, tensor in model.items()}, options=options)
+        if not optimizer["state"]:  # a state saved before the first step: nothing to shard (and torch's
+            self.optimizer.load_state_dict(optimizer)  # setter would take a step at lr 0 to fill one)
+            return
         names = [PREFIX + name for name in self._names]
         by_name = {"state": {names[int(i)]: value for i, value in optimizer["state"].items()},
                    "param_groups": [{**group, "params": [names[int(i)] for i in group["params"]]}
@@ -229,6 +257,8 @@ class ShardedLearner(Learner):
             model = self._model_class(self._config)
         model.load_state_dict(full, assign=True)
         model.tie_weights()
+        if self._generation_config is not None:  # the SFT checkpoint's (eos ids, sampling defaults), not the config's
+            model.generation_config = copy.deepcopy(self._generation_config)
         for name, buffer in self.policy.named_buffers():  # FSDP shards parameters only: buffers are whole here
             owner, _, leaf = name.rpartition(".")
             model.get_submodule(owner)._buffers[leaf] = buffer.detach().to("cpu", copy=True)

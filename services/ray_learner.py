@@ -125,7 +125,7 @@ class RayLearner:
     """The learner methods the loop (and qsgrpo.checkpoint) use, over the job's `LearnerActor`s.
 
     Large values stay in the object store: `ref_logprobs` returns ObjectRefs (once computed), one
-    per rank, that `update` passes back to their ranks (the old log-probs come from the update's
+    per rank (fetched once only to see errors, with several ranks), that `update` passes back to their ranks (the old log-probs come from the update's
     first pass), and `export_weights` returns the ObjectRef (rank 0's) that
     `RayRollouts.push_weights` hands to every rollout actor; the driver fetches none of them. Every
     call goes to every rank, and their answers are awaited together (`_gather`: the first failure
@@ -174,7 +174,10 @@ class RayLearner:
     def ref_logprobs(self, groups) -> list[ray.ObjectRef]:
         groups = ray.put(list(groups))  # once, for every rank
         refs = self._all("ref_logprobs", groups)
-        ray.wait(refs, num_returns=len(refs), fetch_local=False)
+        if len(refs) == 1:
+            ray.wait(refs, fetch_local=False)  # computed; an error in it surfaces in `update`
+        else:  # a rank that failed leaves the others in a collective: raise at once (fetches the log-probs)
+            _gather(refs)
         return refs
 
     def update(self, groups, old, ref: list[ray.ObjectRef]) -> dict:

@@ -42,13 +42,16 @@ def make_vlm(**settings):
 
 
 def vlm_groups(out: str):
-    """Two groups with their own frames (written by the test beforehand, `write_vlm_frames`)."""
+    """Two groups with their own frames (written by the test beforehand, `write_vlm_frames`) and
+    one without: shares of two and one, so rank 1's passes are one frame-less group and a padding
+    pass with frames."""
     from learner.learner import TrainGroup
     from tests.learner.test_learner_vlm import PROMPT, RESPONSES
 
     frames = [tuple(sorted(str(f) for f in (Path(out) / f"frames{i}").iterdir())) for i in range(2)]
     return [TrainGroup(PROMPT, RESPONSES, [1.0, 0.0], images=frames[0]),
-            TrainGroup(PROMPT, RESPONSES[::-1], [0.3, 0.9], images=frames[1])]
+            TrainGroup(PROMPT, RESPONSES[::-1], [0.3, 0.9], images=frames[1]),
+            TrainGroup([7, 8, 9], [[10, 11], [13]], [0.0, 1.0])]  # no frames: rank 1 runs no vision tower for it
 
 
 def write_vlm_frames(out: str) -> None:
@@ -110,7 +113,22 @@ def run(rank: int, world: int, port: int, out: str) -> None:
         save("bf16", {"metrics": metrics, "seen": set(seen), "weights": mixed.export_weights(),
                       "param_dtypes": {p.dtype for p in mixed.policy.parameters()},
                       "moment_dtypes": {m.dtype for m in moments}})
-        # a VLM (tiny Qwen2-VL): each rank's group with its frames
+        # the state before any step, then one step (an empty AdamW state must stay empty)
+        fresh = make()
+        first_state = fresh.state()
+        fresh_metrics = iterate(fresh, three_groups())
+        empty = make()
+        empty.load_state(torch.load(os.path.join(out, "empty_state.pt"), weights_only=True))
+        save("fresh", {"state": first_state, "metrics": fresh_metrics, "weights": fresh.export_weights(),
+                       "loaded_metrics": iterate(empty, three_groups()), "loaded_weights": empty.export_weights()})
+        # the checkpoint's generation config is the SFT policy's
+        tuned = tiny_llama(0)
+        tuned.generation_config.eos_token_id, tuned.generation_config.temperature = [2, 7], 0.7
+        tuned.generation_config.do_sample = True
+        sharded = ShardedLearner(tuned, copy.deepcopy(tuned), PAD, LearnerSettings(**SETTINGS))
+        policy = sharded.cpu_policy()
+        save("generation", None if policy is None else policy.generation_config.to_dict())
+        # a VLM (tiny Qwen2-VL): groups with and without frames
         vlm = make_vlm()
         save("vlm", {"metrics": iterate(vlm, vlm_groups(out)), "weights": vlm.export_weights()})
         # a one-process state (tied embeddings) loaded into the group, then one more iteration; as on

@@ -40,6 +40,7 @@ def ranks(tmp_path_factory):
     sharded_ranks.iterate(resumed, sharded_ranks.three_groups())
     torch.save(resumed.state(), out / "one_process_state.pt")
     sharded_ranks.write_vlm_frames(str(out))
+    torch.save(one_process().state(), out / "empty_state.pt")  # before any step: no AdamW state
     mp.spawn(sharded_ranks.run, args=(WORLD, free_port(), str(out)), nprocs=WORLD)
     load = lambda name, rank: torch.load(out / f"{name}-rank{rank}.pt", weights_only=False)
     return load, resumed, str(out)
@@ -164,8 +165,10 @@ def test_bfloat16_passes_over_float32_shards(ranks):
 
 
 def test_a_vlm_trains_on_two_ranks_as_in_one_process(ranks):
-    """A tiny Qwen2-VL, one group with its frames per rank: its vision blocks and decoder layers are
-    FSDP units, the root holds the rest, and the step is the one-process VLM learner's."""
+    """A tiny Qwen2-VL, groups with and without frames (rank 1's share has none, its padding pass
+    has some): its decoder layers are FSDP units, the vision tower is in the root, which every pass
+    gathers and gives a gradient (zero where unused), so the collectives match; the step is the
+    one-process VLM learner's. With the vision blocks as units, gloo aborted on a size mismatch."""
     load, _, out = ranks
     from learner.learner import Learner
     from tests.learner.tiny_vlm import processor, tiny_qwen2_vl
@@ -176,3 +179,29 @@ def test_a_vlm_trains_on_two_ranks_as_in_one_process(ranks):
     for rank in range(WORLD):
         assert_metrics_match(load("vlm", rank)["metrics"], expected)
     assert_weights_match(load("vlm", 0)["weights"], single.export_weights())
+
+
+def test_a_state_taken_before_the_first_step_changes_nothing(ranks):
+    """torch's full optimiser-state getter and setter fill an empty AdamW state by a step at lr 0
+    (step 1, zero moments): the next real step would then take Adam's step-2 bias correction. Both
+    ways here (state() of a fresh group; load_state of a fresh one-process state) the next step is
+    the one-process learner's first."""
+    load, *_ = ranks
+    single = one_process()
+    expected = sharded_ranks.iterate(single, sharded_ranks.three_groups())
+    for rank in range(WORLD):
+        got = load("fresh", rank)
+        assert_metrics_match(got["metrics"], expected)
+        assert_metrics_match(got["loaded_metrics"], expected)
+    got = load("fresh", 0)
+    assert got["state"]["optimizer"]["state"] == {} and got["state"]["step"] == 0
+    assert_weights_match(got["weights"], single.export_weights())
+    assert_weights_match(got["loaded_weights"], single.export_weights())
+
+
+def test_the_cpu_policy_keeps_the_sft_generation_config(ranks):
+    """What vLLM reads from a checkpoint's generation_config.json (eos ids, sampling defaults)."""
+    load, *_ = ranks
+    config = load("generation", 0)
+    assert config["eos_token_id"] == [2, 7] and config["temperature"] == 0.7 and config["do_sample"] is True
+    assert load("generation", 1) is None

@@ -368,8 +368,8 @@ def test_two_learner_ranks_run_the_loop_and_train_as_one_learner(rollouts, local
     """ray.learner_workers = 2: two learner actors in one gloo group (learner.sharded) run the loop
     over the rollout actors (the weights they push are rank 0's gather, the checkpoint a whole
     one-process state), and a further update of theirs equals a one-process learner's resumed from
-    that checkpoint (tests/learner/test_sharded.py has the finer cases); a killed rank fails the
-    next update at once."""
+    that checkpoint (tests/learner/test_sharded.py has the finer cases); a rank's error, and a
+    killed rank, fail the next call at once."""
     import json
 
     from learner.learner import TrainGroup
@@ -407,10 +407,17 @@ def test_two_learner_ranks_run_the_loop_and_train_as_one_learner(rollouts, local
         after = from_wire(ray.get(learner.export_weights()))
         assert all(torch.allclose(after[name], value, atol=1e-5) for name, value in local.export_weights().items())
 
+        # a rank whose share fails before its pass (frames for a text policy) is raised at once, while
+        # rank 0 waits in its first all-gather for a peer that will not come
+        from ray.exceptions import RayActorError, RayTaskError
+
+        framed = groups[:2] + [TrainGroup(ids(12), [ids(5)], [0.0], 1, ("frame.png",))]
+        started = time.monotonic()
+        with pytest.raises(RayTaskError, match="the policy is text-only"):
+            learner.ref_logprobs(framed)
+        assert time.monotonic() - started < 30
         # a dead rank fails the next call at once: rank 0's collective sees its peer's socket close
         # (gloo), so nothing waits for the group's 600 s timeout
-        from ray.exceptions import RayActorError
-
         ray.kill(learner.actors[1])
         started = time.monotonic()
         with pytest.raises(RayActorError):
