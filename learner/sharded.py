@@ -43,10 +43,10 @@ class _Passes(torch.nn.Module):
     """The FSDP root around a model: its forward is one teacher-forced pass, so the root unit's
     parameters (those in no decoder-layer unit) are gathered around the whole pass.
 
-    With grad on, the pass's log-probs get `0 * sum(root parameters)` added: the same values, but
-    every root parameter gets a gradient (0 where the pass did not use it, e.g. a VLM's vision
-    tower on a group without frames), so every rank reduce-scatters the same tensors whatever its
-    share holds."""
+    With grad on, the pass's log-probs get 0 times one element of each root parameter added: the
+    same values, but every root parameter gets a gradient (0 where the pass did not use it, e.g. a
+    VLM's vision tower on a group without frames), so every rank reduce-scatters the same tensors
+    whatever its share holds."""
 
     def __init__(self, inner: torch.nn.Module, root_names: Sequence[str]):
         super().__init__()
@@ -57,7 +57,7 @@ class _Passes(torch.nn.Module):
         logp, mask = teacher_forced_pass(self.inner, batch)
         if torch.is_grad_enabled() and self.root_names:
             touched = [self.inner.get_parameter(name) for name in self.root_names]
-            logp = logp + 0.0 * sum(p.sum() for p in touched if p.requires_grad)
+            logp = logp + 0.0 * sum(p.reshape(-1)[0] for p in touched if p.requires_grad)
         return logp, mask
 
 
