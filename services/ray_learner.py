@@ -124,14 +124,16 @@ class LearnerActor:
 class RayLearner:
     """The learner methods the loop (and qsgrpo.checkpoint) use, over the job's `LearnerActor`s.
 
-    Large values stay in the object store: `ref_logprobs` returns ObjectRefs (once computed), one
-    per rank (fetched once only to see errors, with several ranks), that `update` passes back to their ranks (the old log-probs come from the update's
-    first pass), and `export_weights` returns the ObjectRef (rank 0's) that
-    `RayRollouts.push_weights` hands to every rollout actor; the driver fetches none of them. Every
-    call goes to every rank, and their answers are awaited together (`_gather`: the first failure
-    is raised at once, not after the others time out in a collective); rank 0's is returned.
-    `version` is cached: it changes only in `update` and `load_state`. `policy` fetches a CPU copy
-    of the model (for `qsgrpo.checkpoint`; `save_policy` writes on rank 0's node instead).
+    Every call goes to every rank, and their answers are awaited together (`_gather`: the first
+    failure is raised at once, not after the other ranks time out in a collective); rank 0's is
+    returned. Large values stay in the object store: `ref_logprobs` returns ObjectRefs (once
+    computed), one per rank, that `update` passes back to their ranks (the old log-probs come from
+    the update's first pass); with several ranks the driver fetches them once, to see an error at
+    once (log-probs are small). `export_weights` returns the ObjectRef of rank 0's weights, which
+    `RayRollouts.push_weights` hands to every rollout actor; the driver never fetches it (it waits
+    for the other ranks' empty answers only). `version` is cached: it changes only in `update`
+    and `load_state`. `policy` fetches a CPU copy of the model (for `qsgrpo.checkpoint`;
+    `save_policy` writes on rank 0's node instead).
 
     The constructor only submits the actors (and, for several ranks, their rendezvous), so their
     start (imports, model, reference copy) can overlap the rollout actors' (`qsgrpo.run.build_backend`);
@@ -188,7 +190,9 @@ class RayLearner:
         return metrics
 
     def export_weights(self) -> ray.ObjectRef:
-        return self._all("export_weights")[0]  # the other ranks take part in the gather; rank 0 returns the weights
+        refs = self._all("export_weights")  # every rank takes part in the gather; rank 0 returns the weights
+        _gather(refs[1:])  # None each, or a rank's error at once (rank 0's surfaces where its ref is read)
+        return refs[0]
 
     def state(self) -> dict:
         return _gather(self._all("state"))[0]
