@@ -3,13 +3,14 @@
 `ShardedLearner` is a `learner.learner.Learner` in each rank of an initialised torch.distributed
 process group (gloo on CPUs, NCCL on GPUs). Policy and reference are sharded with `fully_shard`
 (each decoder layer of the language model is a unit, `units_of`; the root unit holds the rest:
-embeddings, final norm, head, a VLM's vision tower), AdamW holds only the local
-shards, so a policy and its optimiser state that do not fit one device fit the group.
+embeddings, final norm, head, a VLM's vision tower), AdamW holds only the local shards, so a
+policy and its optimiser state that do not fit one device fit the group. The models may come on
+the CPU: only the shards go to the device.
 
 Contracts (on top of the Learner's):
 - Every rank is given the whole mini-batch; rank r takes the r-th of `world` contiguous shares of
-  its groups, as equal as possible (earlier shares one larger). Each
-  pass runs as many forwards on every rank, so the collectives match: a rank with a smaller share
+  its groups, as equal as possible (earlier shares one larger). Each pass runs as many forwards
+  on every rank, so the collectives match: a rank with a smaller share
   (or none, with fewer groups than ranks) also runs its missing passes on the mini-batch's first
   group, with zero weight in the loss.
 - `ref_logprobs` / `old_logprobs` return the log-probs of the rank's own share, and `update` takes
@@ -18,6 +19,10 @@ Contracts (on top of the Learner's):
   backpropagates the sum of its groups' losses times `world / n_groups`, and FSDP averages the
   gradients over the `world` ranks, so the step equals the one-process step up to float rounding
   (reduction order). Metrics are merged over all groups, in mini-batch order, on every rank.
+- A VLM's vision tower is in the root unit and every pass gives it a gradient (`_Passes`), so a
+  rank whose share has no frames runs the same collectives as one whose share has some; where no
+  group of the mini-batch has frames the tower's gradients are dropped before the step, as one
+  process never makes them (no AdamW step, decay or state for it).
 - NaN/inf guard: a rank that sees non-finite inputs or loss still runs its passes and its
   backward (the collectives must match); the ranks then agree (an all-reduce) to skip the step,
   with the reason "inputs" if any rank saw such inputs, else "loss"; the gradient norm is the
@@ -43,25 +48,30 @@ class _Passes(torch.nn.Module):
     """The FSDP root around a model: its forward is one teacher-forced pass, so the root unit's
     parameters (those in no decoder-layer unit) are gathered around the whole pass.
 
-    With grad on, the pass's log-probs get 0 times one element of each root parameter added: the
-    same values, but every root parameter gets a gradient (0 where the pass did not use it, e.g. a
-    VLM's vision tower on a group without frames), so every rank reduce-scatters the same tensors
-    whatever its share holds."""
+    `frame_names`: the root parameters a pass uses only when its group has frames (a VLM's vision
+    tower, `frame_parameters`). With grad on, the pass's log-probs get 0 times one element of each
+    added: the same values, but each gets a gradient (0 where unused), so every rank reduce-scatters
+    the same tensors whether its share has frames or not. (`ShardedLearner._step` then drops those
+    gradients where no group of the mini-batch had frames, as one process would never have made them.)"""
 
-    def __init__(self, inner: torch.nn.Module, root_names: Sequence[str]):
+    def __init__(self, inner: torch.nn.Module, frame_names: Sequence[str]):
         super().__init__()
         self.inner = inner
-        self.root_names = list(root_names)
+        self.frame_names = list(frame_names)
 
     def forward(self, batch):
         logp, mask = teacher_forced_pass(self.inner, batch)
-        if torch.is_grad_enabled() and self.root_names:
-            touched = [self.inner.get_parameter(name) for name in self.root_names]
+        if torch.is_grad_enabled() and self.frame_names:
+            touched = [self.inner.get_parameter(name) for name in self.frame_names]
             logp = logp + 0.0 * sum(p.reshape(-1)[0] for p in touched if p.requires_grad)
         return logp, mask
 
 
 PREFIX = "inner."
+
+
+def _decoder(model: torch.nn.Module) -> torch.nn.Module:
+    return model.get_decoder() if hasattr(model, "get_decoder") else model
 
 
 def units_of(model: torch.nn.Module) -> list[torch.nn.Module]:
@@ -70,25 +80,30 @@ def units_of(model: torch.nn.Module) -> list[torch.nn.Module]:
     blocks stay in the root unit: a group without frames does not run them, and a unit that one
     rank runs and another does not would desynchronise the ranks' collectives."""
     classes = set(getattr(model, "_no_split_modules", None) or ())
-    decoder = model.get_decoder() if hasattr(model, "get_decoder") else model
-    return [m for m in decoder.modules() if type(m).__name__ in classes]
+    return [m for m in _decoder(model).modules() if type(m).__name__ in classes]
+
+
+def frame_parameters(model: torch.nn.Module) -> list[str]:
+    """Names of the parameters outside the language model and its output head: a VLM's vision
+    tower and projector, which only a group with frames uses (none for a text policy)."""
+    text = {id(p) for p in _decoder(model).parameters()} | {id(p) for p in model.get_output_embeddings().parameters()}
+    return [name for name, p in model.named_parameters() if id(p) not in text]
 
 
 def shard(model: torch.nn.Module, mesh, compute_dtype: str = "float32") -> _Passes:
-    """`model` sharded in place over `mesh`: one unit per module of `units_of(model)`, the rest in
-    the root unit; returns the root, whose forward(batch) gives (log-probs, mask).
+    """`model` sharded in place over `mesh` (moved to its device unit by unit, so the whole model
+    is never there at once): one unit per module of `units_of(model)`, the rest in the root unit;
+    returns the root, whose forward(batch) gives (log-probs, mask).
     `compute_dtype` bfloat16: FSDP gathers the parameters for each pass as bfloat16 copies (the
     shards, their gradients and the gradient reduction stay float32)."""
     from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
     policy = MixedPrecisionPolicy(param_dtype=torch.bfloat16 if compute_dtype == "bfloat16" else None,
                                   reduce_dtype=torch.float32)
-    units = units_of(model)
-    in_units = {id(p) for unit in units for p in unit.parameters()}
-    root_names = [name for name, p in model.named_parameters() if id(p) not in in_units]
-    for module in units:
+    frame_names = frame_parameters(model)
+    for module in units_of(model):
         fully_shard(module, mesh=mesh, mp_policy=policy)
-    root = _Passes(model, root_names)
+    root = _Passes(model, frame_names)
     fully_shard(root, mesh=mesh, mp_policy=policy)
     return root
 
@@ -105,13 +120,16 @@ class ShardedLearner(Learner):
     """One rank of a data-parallel, FSDP-sharded learner; see the module docstring."""
 
     def __init__(self, policy: torch.nn.Module, reference: torch.nn.Module, pad_id: int,
-                 settings: LearnerSettings | None = None, version: int = 0, processor=None):
+                 settings: LearnerSettings | None = None, version: int = 0, processor=None,
+                 device: torch.device | str | None = None):
+        """`device`: where the shards live (default: the policy's); policy and reference may come on
+        the CPU, and only their shards go to `device`."""
         if not dist.is_initialized():
             raise RuntimeError("ShardedLearner needs an initialised torch.distributed process group")
         from torch.distributed.device_mesh import init_device_mesh
 
         self.rank, self.world = dist.get_rank(), dist.get_world_size()
-        device = next(policy.parameters()).device
+        device = torch.device(device) if device is not None else next(policy.parameters()).device
         mesh = init_device_mesh(device.type, (self.world,))
         self._model_class, self._config = type(policy), policy.config
         self._generation_config = copy.deepcopy(getattr(policy, "generation_config", None))
@@ -120,7 +138,8 @@ class ShardedLearner(Learner):
         dtype = (settings or LearnerSettings()).compute_dtype
         self._passes = {id(policy): shard(policy, mesh, dtype), id(reference): shard(reference, mesh, dtype)}
         super().__init__(policy, reference, pad_id, settings, version, processor)
-        self._round = None  # (n groups, padding passes, padding batch) of the update in progress
+        self._frame_params = [policy.get_parameter(name) for name in self._passes[id(policy)].frame_names]
+        self._round = None  # (n groups, padding passes, padding batch, any frames) of the update in progress
 
     def _logprobs(self, model: torch.nn.Module, batch):
         return self._passes[id(model)](batch)
@@ -154,7 +173,7 @@ class ShardedLearner(Learner):
         """`old` and `ref`: this rank's share's, as its `old_logprobs` / `ref_logprobs` gave them."""
         if not groups:
             raise ValueError("update needs at least one group")
-        self._round = (len(groups), *self._padding(groups))
+        self._round = (len(groups), *self._padding(groups), any(g.images for g in groups))
         try:
             metrics = super().update(self._mine(groups), old, ref)
         finally:
@@ -166,7 +185,7 @@ class ShardedLearner(Learner):
     def _step(self, prepared) -> dict:
         """One optimiser step of the whole group (module docstring: loss scale, padding, NaN guard)."""
         s = self.settings
-        n_groups, missing, padding = self._round
+        n_groups, missing, padding, frames = self._round
         self.optimizer.zero_grad(set_to_none=True)
         lr = self.optimizer.param_groups[0]["lr"]
         bad_inputs = bad_loss = False
@@ -185,6 +204,9 @@ class ShardedLearner(Learner):
         for _ in range(missing):
             logp, _mask = self._logprobs(self.policy, padding)
             (logp.sum() * 0.0).backward()
+        if not frames:  # no group used the vision tower: no gradient (nor AdamW step, decay) for it
+            for p in self._frame_params:
+                p.grad = None
         flags = torch.tensor([float(bad_inputs), float(bad_loss)], device=self.device)
         dist.all_reduce(flags, op=dist.ReduceOp.MAX)
         if flags[0] > 0:
@@ -242,7 +264,14 @@ class ShardedLearner(Learner):
         by_name = {"state": {names[int(i)]: value for i, value in optimizer["state"].items()},
                    "param_groups": [{**group, "params": [names[int(i)] for i in group["params"]]}
                                     for group in optimizer["param_groups"]]}
-        set_optimizer_state_dict(root, self.optimizer, by_name, options=options)
+        # not strict: a parameter that never had a gradient (a VLM's vision tower before any frames)
+        # has no AdamW state; torch's setter fills every missing one (a step at lr 0), so those go again
+        set_optimizer_state_dict(root, self.optimizer, by_name,
+                                 options=StateDictOptions(full_state_dict=True, strict=False))
+        saved = {int(i) for i in optimizer["state"]}
+        for i, p in enumerate(self.params):
+            if i not in saved:
+                self.optimizer.state.pop(p, None)
 
     def export_weights(self) -> dict[str, torch.Tensor]:
         """The whole policy under HF names, CPU, on rank 0 ({} elsewhere); a collective."""

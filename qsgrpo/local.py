@@ -116,9 +116,11 @@ def build_learner(job: JobConfig, model_dir: str, tokenizer=None, processor=None
         pad = processor.tokenizer.pad_token_id
         if pad is None:
             raise ValueError(f"the tokenizer of {model_dir} has no pad token; the learner pads its rows with it")
-    kind = ShardedLearner if sharded else Learner
-    return kind(load_policy(model_dir).to(device), load_policy(model_dir).to(device), pad, learner_settings(job),
-                processor=processor)
+    if sharded:  # loaded on the CPU: only each rank's shards go to its device
+        return ShardedLearner(load_policy(model_dir), load_policy(model_dir), pad, learner_settings(job),
+                              processor=processor, device=device)
+    return Learner(load_policy(model_dir).to(device), load_policy(model_dir).to(device), pad, learner_settings(job),
+                   processor=processor)
 
 
 class LocalRollouts:

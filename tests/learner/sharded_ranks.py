@@ -54,6 +54,13 @@ def vlm_groups(out: str):
             TrainGroup([7, 8, 9], [[10, 11], [13]], [0.0, 1.0])]  # no frames: rank 1 runs no vision tower for it
 
 
+def frameless_groups():
+    """Two VLM groups without frames."""
+    from learner.learner import TrainGroup
+
+    return [TrainGroup([7, 8, 9], [[10, 11], [13]], [0.0, 1.0]), TrainGroup([7, 9], [[12, 14, 15], [11]], [0.7, 0.1])]
+
+
 def write_vlm_frames(out: str) -> None:
     from tests.learner.tiny_vlm import write_frames
 
@@ -131,6 +138,17 @@ def run(rank: int, world: int, port: int, out: str) -> None:
         # a VLM (tiny Qwen2-VL): groups with and without frames
         vlm = make_vlm()
         save("vlm", {"metrics": iterate(vlm, vlm_groups(out)), "weights": vlm.export_weights()})
+        # a VLM mini-batch without frames: the vision tower gets no gradient, no AdamW state, no decay;
+        # then a one-process VLM state taken after such a batch (no AdamW state for the tower) resumes
+        plain = make_vlm(weight_decay=0.1)
+        metrics = iterate(plain, frameless_groups())
+        states = sum(1 for _ in plain.optimizer.state)
+        resumed_vlm = make_vlm(weight_decay=0.1)
+        resumed_vlm.load_state(torch.load(os.path.join(out, "vlm_frameless_state.pt"), weights_only=True))
+        save("vlm_frameless", {"metrics": metrics, "weights": plain.export_weights(), "states": states,
+                               "resumed_states": sum(1 for _ in resumed_vlm.optimizer.state),
+                               "resumed_metrics": iterate(resumed_vlm, vlm_groups(out)),
+                               "resumed_weights": resumed_vlm.export_weights()})
         # a one-process state (tied embeddings) loaded into the group, then one more iteration; as on
         # a resume, policy and reference start from the SFT weights (seed 2) and the state moves the policy
         state = torch.load(os.path.join(out, "one_process_state.pt"), weights_only=True)

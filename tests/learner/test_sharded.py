@@ -27,6 +27,14 @@ def one_process(seed=0, tied=False) -> Learner:
     return Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**sharded_ranks.SETTINGS))
 
 
+def one_process_vlm(**settings) -> Learner:
+    from tests.learner.tiny_vlm import processor, tiny_qwen2_vl
+
+    policy = tiny_qwen2_vl()
+    return Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**{**sharded_ranks.SETTINGS, **settings}),
+                   processor=processor())
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -41,6 +49,9 @@ def ranks(tmp_path_factory):
     torch.save(resumed.state(), out / "one_process_state.pt")
     sharded_ranks.write_vlm_frames(str(out))
     torch.save(one_process().state(), out / "empty_state.pt")  # before any step: no AdamW state
+    frameless = one_process_vlm(weight_decay=0.1)  # after a batch without frames: no AdamW state for the tower
+    sharded_ranks.iterate(frameless, sharded_ranks.frameless_groups())
+    torch.save(frameless.state(), out / "vlm_frameless_state.pt")
     mp.spawn(sharded_ranks.run, args=(WORLD, free_port(), str(out)), nprocs=WORLD)
     load = lambda name, rank: torch.load(out / f"{name}-rank{rank}.pt", weights_only=False)
     return load, resumed, str(out)
@@ -51,12 +62,12 @@ def assert_metrics_match(sharded: dict, single: dict):
         assert sharded[key] == pytest.approx(single[key], rel=1e-5, abs=1e-6), key
 
 
-def assert_weights_match(a: dict, b: dict):
+def assert_weights_match(a: dict, b: dict, atol: float = 1e-5):
     """Within 1e-5: seen up to 1.3e-6 apart after two AdamW steps at lr 3e-3 (the size of one step,
     which a wrong gradient would move a weight by)."""
     assert a.keys() == b.keys()
     for name in a:
-        assert torch.allclose(a[name], b[name], atol=1e-5), name
+        assert torch.allclose(a[name], b[name], atol=atol), name
 
 
 @pytest.mark.parametrize("n, expected", [(3, [(0, 2), (2, 3)]), (1, [(0, 1), (1, 1)]), (4, [(0, 2), (2, 4)])])
@@ -170,11 +181,7 @@ def test_a_vlm_trains_on_two_ranks_as_in_one_process(ranks):
     gathers and gives a gradient (zero where unused), so the collectives match; the step is the
     one-process VLM learner's. With the vision blocks as units, gloo aborted on a size mismatch."""
     load, _, out = ranks
-    from learner.learner import Learner
-    from tests.learner.tiny_vlm import processor, tiny_qwen2_vl
-
-    policy = tiny_qwen2_vl()
-    single = Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**sharded_ranks.SETTINGS), processor=processor())
+    single = one_process_vlm()
     expected = sharded_ranks.iterate(single, sharded_ranks.vlm_groups(out))
     for rank in range(WORLD):
         assert_metrics_match(load("vlm", rank)["metrics"], expected)
@@ -205,3 +212,27 @@ def test_the_cpu_policy_keeps_the_sft_generation_config(ranks):
     config = load("generation", 0)
     assert config["eos_token_id"] == [2, 7] and config["temperature"] == 0.7 and config["do_sample"] is True
     assert load("generation", 1) is None
+
+
+def test_a_vlm_batch_without_frames_leaves_the_vision_tower_as_one_process_does(ranks):
+    """No group has frames: one process gives the vision tower no gradient, so AdamW neither steps
+    nor decays it and keeps no state for it; the group does the same (its zero-weighted touches of
+    the tower are dropped). A one-process state without the tower's AdamW state then resumes on the
+    group and trains on frames as the one-process learner does."""
+    load, _, out = ranks
+    single = one_process_vlm(weight_decay=0.1)
+    expected = sharded_ranks.iterate(single, sharded_ranks.frameless_groups())
+    states = len(single.optimizer.state)
+    assert 0 < states < len(list(single.policy.parameters()))  # the tower has none
+    continued = sharded_ranks.iterate(single, sharded_ranks.vlm_groups(out))
+    for rank in range(WORLD):
+        got = load("vlm_frameless", rank)
+        assert_metrics_match(got["metrics"], expected)
+        assert got["states"] == got["resumed_states"] == states
+        assert_metrics_match(got["resumed_metrics"], continued)
+    # the tower's first AdamW step (lr * g / (|g| + eps)) magnifies the rounding of its smallest
+    # gradients: seen 2.3e-5 apart; a wrong AdamW state (step 2's bias correction) moves it 7.7e-4
+    assert_weights_match(load("vlm_frameless", 0)["resumed_weights"], single.export_weights(), atol=1e-4)
+    first = one_process_vlm(weight_decay=0.1)
+    sharded_ranks.iterate(first, sharded_ranks.frameless_groups())
+    assert_weights_match(load("vlm_frameless", 0)["weights"], first.export_weights())
