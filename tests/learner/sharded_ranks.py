@@ -143,9 +143,11 @@ def run(rank: int, world: int, port: int, out: str) -> None:
         plain = make_vlm(weight_decay=0.1)
         metrics = iterate(plain, frameless_groups())
         states = sum(1 for _ in plain.optimizer.state)
+        saved = plain.state()["optimizer"]
         resumed_vlm = make_vlm(weight_decay=0.1)
         resumed_vlm.load_state(torch.load(os.path.join(out, "vlm_frameless_state.pt"), weights_only=True))
         save("vlm_frameless", {"metrics": metrics, "weights": plain.export_weights(), "states": states,
+                               "saved_states": sorted(saved.get("state", {})),
                                "resumed_states": sum(1 for _ in resumed_vlm.optimizer.state),
                                "resumed_metrics": iterate(resumed_vlm, vlm_groups(out)),
                                "resumed_weights": resumed_vlm.export_weights()})

@@ -224,12 +224,14 @@ def test_a_vlm_batch_without_frames_leaves_the_vision_tower_as_one_process_does(
     expected = sharded_ranks.iterate(single, sharded_ranks.frameless_groups())
     states = len(single.optimizer.state)
     assert 0 < states < len(list(single.policy.parameters()))  # the tower has none
+    saved = sorted(single.state()["optimizer"]["state"])
     continued = sharded_ranks.iterate(single, sharded_ranks.vlm_groups(out))
     for rank in range(WORLD):
         got = load("vlm_frameless", rank)
         assert_metrics_match(got["metrics"], expected)
         assert got["states"] == got["resumed_states"] == states
         assert_metrics_match(got["resumed_metrics"], continued)
+    assert load("vlm_frameless", 0)["saved_states"] == saved  # state() of a partial AdamW state: the same entries
     # the tower's first AdamW step (lr * g / (|g| + eps)) magnifies the rounding of its smallest
     # gradients: seen 2.3e-5 apart; a wrong AdamW state (step 2's bias correction) moves it 7.7e-4
     assert_weights_match(load("vlm_frameless", 0)["resumed_weights"], single.export_weights(), atol=1e-4)
