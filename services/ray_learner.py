@@ -94,14 +94,15 @@ class LearnerActor:
     def update(self, groups, old: list, ref: list) -> tuple[dict, int]:
         return self.learner.update(groups, old, ref), self.learner.version
 
-    def export_weights(self) -> WireWeights | None:
-        """The wire weights (rank 0's; None on the other ranks of a group)."""
+    def export_weights(self) -> WireWeights | ray.ObjectRef | None:
+        """The wire weights; in a group, rank 0 returns a reference to them (put here, so that the
+        driver can wait for every rank's answer without fetching the weights) and the others None."""
         if self.world == 1:  # no snapshot copy needed: the return value is serialised into the object store right here
             from learner.model import state_dict_for_engine
 
             return to_wire(state_dict_for_engine(self.learner.policy))
         weights = self.learner.export_weights()
-        return to_wire(weights) if self.rank == 0 else None
+        return ray.put(to_wire(weights)) if self.rank == 0 else None
 
     def state(self) -> dict:
         return self.learner.state()
@@ -130,8 +131,8 @@ class RayLearner:
     computed), one per rank, that `update` passes back to their ranks (the old log-probs come from
     the update's first pass); with several ranks the driver fetches them once, to see an error at
     once (log-probs are small). `export_weights` returns the ObjectRef of rank 0's weights, which
-    `RayRollouts.push_weights` hands to every rollout actor; the driver never fetches it (it waits
-    for the other ranks' empty answers only). `version` is cached: it changes only in `update`
+    `RayRollouts.push_weights` hands to every rollout actor; the driver never fetches them (in a
+    group, rank 0 answers with a reference it put, so every rank's answer is awaited). `version` is cached: it changes only in `update`
     and `load_state`. `policy` fetches a CPU copy of the model (for `qsgrpo.checkpoint`;
     `save_policy` writes on rank 0's node instead).
 
@@ -190,9 +191,10 @@ class RayLearner:
         return metrics
 
     def export_weights(self) -> ray.ObjectRef:
-        refs = self._all("export_weights")  # every rank takes part in the gather; rank 0 returns the weights
-        _gather(refs[1:])  # None each, or a rank's error at once (rank 0's surfaces where its ref is read)
-        return refs[0]
+        refs = self._all("export_weights")  # every rank takes part in the gather
+        if len(refs) == 1:
+            return refs[0]
+        return _gather(refs)[0]  # rank 0's reference to the weights (the others answer None), or the first error
 
     def state(self) -> dict:
         return _gather(self._all("state"))[0]
