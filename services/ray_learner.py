@@ -132,9 +132,9 @@ class RayLearner:
     the update's first pass); with several ranks the driver fetches them once, to see an error at
     once (log-probs are small). `export_weights` returns the ObjectRef of rank 0's weights, which
     `RayRollouts.push_weights` hands to every rollout actor; the driver never fetches them (in a
-    group, rank 0 answers with a reference it put, so every rank's answer is awaited). `version` is cached: it changes only in `update`
-    and `load_state`. `policy` fetches a CPU copy of the model (for `qsgrpo.checkpoint`;
-    `save_policy` writes on rank 0's node instead).
+    group, rank 0 answers with a reference it put, so every rank's answer is awaited). `version`
+    is cached: it changes only in `update` and `load_state`. `policy` fetches a CPU copy of the
+    model (for `qsgrpo.checkpoint`; `save_policy` writes on rank 0's node instead).
 
     The constructor only submits the actors (and, for several ranks, their rendezvous), so their
     start (imports, model, reference copy) can overlap the rollout actors' (`qsgrpo.run.build_backend`);
@@ -184,8 +184,12 @@ class RayLearner:
         return refs
 
     def update(self, groups, old, ref: list[ray.ObjectRef]) -> dict:
+        """`ref` as `ref_logprobs` gave it; `old`: None (from the update's first pass, as the loop
+        does) or, like `ref`, one entry per rank."""
         groups = ray.put(list(groups))
-        olds = [None] * len(self.actors) if old is None else old
+        olds = [None] * len(self.actors) if old is None else list(old)
+        if len(olds) != len(self.actors) or len(ref) != len(self.actors):
+            raise ValueError(f"{len(self.actors)} learner ranks, but {len(olds)} old and {len(ref)} ref entries")
         answers = _gather([a.update.remote(groups, o, r) for a, o, r in zip(self.actors, olds, ref)])
         metrics, self._version = answers[0]
         return metrics

@@ -411,6 +411,8 @@ def test_two_learner_ranks_run_the_loop_and_train_as_one_learner(rollouts, local
         # rank 0 waits in its first all-gather for a peer that will not come
         from ray.exceptions import RayActorError, RayTaskError
 
+        with pytest.raises(ValueError, match="2 learner ranks, but 2 old and 1 ref entries"):
+            learner.update(groups, [None, None], learner.ref_logprobs(groups)[:1])  # one entry per rank
         framed = groups[:2] + [TrainGroup(ids(12), [ids(5)], [0.0], 1, ("frame.png",))]
         started = time.monotonic()
         with pytest.raises(RayTaskError, match="the policy is text-only"):
