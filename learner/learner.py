@@ -349,7 +349,6 @@ class Learner:
                 torch.cuda.set_rng_state(generator, index)
         random.setstate(_as_python_rng_state(rng["python"]))
 
-
     def _tensor_state(self) -> tuple[dict, dict]:
         """CPU copies of the model's and the optimiser's state dicts (the optimiser's keyed by
         parameter index, torch's own format)."""

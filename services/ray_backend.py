@@ -1,6 +1,6 @@
-"""The job's pieces as Ray actors: `RayRollouts` and `RayLearner` (services.ray_learner) give the controller
-(qsgrpo.loop.train) the same methods as the one-process backend (qsgrpo.local), so the loop
-runs unchanged on one CPU or on a Ray cluster of GPU nodes (issue 5, items 1, 2 and 4).
+"""The job's pieces as Ray actors: `RayRollouts` and `RayLearner` (services.ray_learner) give the
+controller (qsgrpo.loop.train) the same methods as the one-process backend (qsgrpo.local), so the
+loop runs unchanged on one CPU or on a Ray cluster of GPU nodes (issue 5, items 1, 2 and 4).
 
 Topology (all actors are named `<prefix>-...`, prefix = the job name unless given, so the Ray
 dashboard reads like the job; names are unique per Ray namespace, and the job driver gives every
@@ -17,8 +17,8 @@ job its own namespace, `qsgrpo-<job id>`):
   Its contents die with it (it is not restarted): "memory" means nothing survives. With backend
   "redis" each rollout actor opens its own `RedisBuffer` on the job's namespace instead.
 Resources and restart policy come from `JobConfig.ray` in `rollout_options` (and
-`ray_learner.learner_options`) and nowhere else; a job's learner and rollout actors are gang-scheduled in one placement group
-(`JobPlacement`, made by `qsgrpo.run.build_backend`).
+`ray_learner.learner_options`) and nowhere else; a job's learner and rollout actors are
+gang-scheduled in one placement group (`JobPlacement`, made by `qsgrpo.run.build_backend`).
 
 Contracts:
 - Weights go through the object store once per version, as `services.wire.WireWeights` (numpy
@@ -107,8 +107,9 @@ class JobPlacement:
     on a full cluster could each hold part of what they need and wait for the rest forever.
 
     Roles: 0 .. W-1 are the learner's ranks (W = `ray.learner_workers`), W + i is rollout actor i;
-    each gets its own bundle in that order (`ray.learner_cpus/gpus`, `ray.cpus_per_actor/gpus_per_actor`;
-    an actor that declares no resources gets no bundle and is placed as before). A restarted or re-created rollout actor goes back into its own bundle. The
+    each gets its own bundle in that order (`ray.learner_cpus/gpus`,
+    `ray.cpus_per_actor/gpus_per_actor`; an actor that declares no resources gets no bundle and is
+    placed as before). A restarted or re-created rollout actor goes back into its own bundle. The
     group belongs to the driver: Ray removes it (and the actors in it) when the driver exits;
     `remove()` does so at once (a driver that runs several jobs in one process)."""
 

@@ -151,9 +151,8 @@ class RayLearner:
                                  **({} if placement is None else placement.options(rank))).remote(
                 job, str(model_dir), rank, world)
             for rank in range(world)]
-        self.actor = self.actors[0]
         if world > 1:
-            address = self.actor.address.remote()  # resolved by Ray before any rank's join runs
+            address = self.actors[0].address.remote()  # resolved by Ray before any rank's join runs
             self._joined = [a.join.remote(address) for a in self.actors]
         else:
             self._joined = []

@@ -6,7 +6,6 @@ float rounding: the two sum the same gradients in another order.
 """
 import copy
 import math
-import socket
 
 import pytest
 import torch
@@ -14,6 +13,7 @@ import torch.multiprocessing as mp
 
 from learner.learner import Learner, LearnerSettings
 from learner.sharded import share_bounds
+from services.local import free_port
 from tests.learner import sharded_ranks
 from tests.learner.test_learner import PAD, groups_of, tiny_llama
 
@@ -33,12 +33,6 @@ def one_process_vlm(**settings) -> Learner:
     policy = tiny_qwen2_vl()
     return Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**{**sharded_ranks.SETTINGS, **settings}),
                    processor=processor())
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

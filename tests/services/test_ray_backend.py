@@ -1,5 +1,5 @@
-"""RayRollouts and RayLearner (services/ray_backend.py, services/ray_learner.py) on a local Ray cluster, with real in-process
-vLLM engines inside the rollout actors (issue 5, items 1 and 2).
+"""RayRollouts and RayLearner (services/ray_backend.py, services/ray_learner.py) on a local Ray
+cluster, with real in-process vLLM engines inside the rollout actors (issue 5, items 1 and 2).
 
 Setup, once for the module: a tiny random Llama (policy.toymodel preset "tiny") with the toy
 policy's tokenizer (policy.tokenizer: format tags and <|response|>), trained here on the prompts and
@@ -407,12 +407,13 @@ def test_two_learner_ranks_run_the_loop_and_train_as_one_learner(rollouts, local
         after = from_wire(ray.get(learner.export_weights()))
         assert all(torch.allclose(after[name], value, atol=1e-5) for name, value in local.export_weights().items())
 
+        with pytest.raises(ValueError, match="2 learner ranks, but 2 old and 1 ref entries"):
+            learner.update(groups, [None, None], learner.ref_logprobs(groups)[:1])  # one entry per rank
+
         # a rank whose share fails before its pass (frames for a text policy) is raised at once, while
         # rank 0 waits in its first all-gather for a peer that will not come
         from ray.exceptions import RayActorError, RayTaskError
 
-        with pytest.raises(ValueError, match="2 learner ranks, but 2 old and 1 ref entries"):
-            learner.update(groups, [None, None], learner.ref_logprobs(groups)[:1])  # one entry per rank
         framed = groups[:2] + [TrainGroup(ids(12), [ids(5)], [0.0], 1, ("frame.png",))]
         started = time.monotonic()
         with pytest.raises(RayTaskError, match="the policy is text-only"):
