@@ -5,7 +5,8 @@ process group (gloo on CPUs, NCCL on GPUs). Policy and reference are sharded wit
 (each decoder layer of the language model is a unit, `units_of`; the root unit holds the rest:
 embeddings, final norm, head, a VLM's vision tower), AdamW holds only the local shards, so a
 policy and its optimiser state that do not fit one device fit the group. The models may come on
-the CPU: only the shards go to the device.
+the CPU (only the shards go to the device), or on the meta device with their weights on rank 0
+alone (`ShardedLearner.from_pretrained`: one copy in host memory for the whole group).
 
 Contracts (on top of the Learner's):
 - Every rank is given the whole mini-batch; rank r takes the r-th of `world` contiguous shares of
@@ -116,30 +117,74 @@ def share_bounds(n: int, world: int, rank: int) -> tuple[int, int]:
     return start, start + size + (rank < extra)
 
 
+def _receive(root: _Passes, source: torch.nn.Module | None, device: torch.device) -> None:
+    """Fill a model sharded on the meta device from rank 0's whole `source` (None on the others):
+    storage for the shards on `device`, then each parameter scattered from rank 0 (torch's full
+    state-dict loader, broadcast from rank 0) and each buffer broadcast whole (FSDP shards only
+    parameters; RoPE's inv_freq is in no state dict)."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
+
+    root.to_empty(device=device)
+    full = {} if source is None else {PREFIX + name: t for name, t in source.state_dict().items()}
+    set_model_state_dict(root, full, options=StateDictOptions(full_state_dict=True, broadcast_from_rank0=True))
+    with torch.no_grad():
+        for name, buffer in root.inner.named_buffers():
+            if source is not None:
+                buffer.copy_(source.get_buffer(name))
+            dist.broadcast(buffer, src=0)
+
+
 class ShardedLearner(Learner):
     """One rank of a data-parallel, FSDP-sharded learner; see the module docstring."""
 
     def __init__(self, policy: torch.nn.Module, reference: torch.nn.Module, pad_id: int,
                  settings: LearnerSettings | None = None, version: int = 0, processor=None,
-                 device: torch.device | str | None = None):
+                 device: torch.device | str | None = None, source: torch.nn.Module | None = None):
         """`device`: where the shards live (default: the policy's); policy and reference may come on
-        the CPU, and only their shards go to `device`."""
+        the CPU, and only their shards go to `device`. Or they come on the meta device (no weights),
+        and `source`, a whole model on rank 0 only (None elsewhere), gives both their parameters
+        and buffers, each rank receiving only its shards (`from_pretrained`)."""
         if not dist.is_initialized():
             raise RuntimeError("ShardedLearner needs an initialised torch.distributed process group")
         from torch.distributed.device_mesh import init_device_mesh
 
         self.rank, self.world = dist.get_rank(), dist.get_world_size()
+        on_meta = next(policy.parameters()).is_meta
+        if on_meta and (device is None or (source is None) != (self.rank != 0)):
+            raise ValueError("models on the meta device need a `device`, and a `source` on rank 0 only")
         device = torch.device(device) if device is not None else next(policy.parameters()).device
         mesh = init_device_mesh(device.type, (self.world,))
         self._model_class, self._config = type(policy), policy.config
-        self._generation_config = copy.deepcopy(getattr(policy, "generation_config", None))
+        owner = source if on_meta else policy  # whose generation config the checkpoint policy keeps
+        self._generation_config = copy.deepcopy(getattr(owner, "generation_config", None))
         self._names = [name for name, _ in policy.named_parameters()]  # the optimiser's parameter order
         reference.eval().requires_grad_(False)
         dtype = (settings or LearnerSettings()).compute_dtype
         self._passes = {id(policy): shard(policy, mesh, dtype), id(reference): shard(reference, mesh, dtype)}
+        if on_meta:
+            for model in (policy, reference):
+                _receive(self._passes[id(model)], source, device)
         super().__init__(policy, reference, pad_id, settings, version, processor)
         self._frame_params = [policy.get_parameter(name) for name in self._passes[id(policy)].frame_names]
         self._round = None  # (n groups, padding passes, padding batch, any frames) of the update in progress
+
+    @classmethod
+    def from_pretrained(cls, model_dir: str, pad_id: int, settings: LearnerSettings | None = None,
+                        processor=None, device: torch.device | str = "cpu") -> "ShardedLearner":
+        """Policy and reference from one HF-layout checkpoint dir (`learner.model.load_policy`'s),
+        in host memory only once per group: rank 0 reads the weights, the other ranks only the
+        config, and every rank builds both models on the meta device and receives its shards from
+        rank 0. (Loading whole models on every rank would need two float32 copies per rank.)"""
+        from transformers import AutoConfig, AutoModelForCausalLM, AutoModelForImageTextToText
+
+        from learner.model import is_vlm_config, load_policy
+
+        config = AutoConfig.from_pretrained(model_dir)
+        auto = AutoModelForImageTextToText if is_vlm_config(config) else AutoModelForCausalLM
+        with torch.device("meta"):
+            policy, reference = (auto.from_config(config, dtype=torch.float32) for _ in range(2))
+        source = load_policy(model_dir) if dist.get_rank() == 0 else None
+        return cls(policy, reference, pad_id, settings, processor=processor, device=device, source=source)
 
     def _logprobs(self, model: torch.nn.Module, batch):
         return self._passes[id(model)](batch)

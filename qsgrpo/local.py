@@ -116,9 +116,9 @@ def build_learner(job: JobConfig, model_dir: str, tokenizer=None, processor=None
         pad = processor.tokenizer.pad_token_id
         if pad is None:
             raise ValueError(f"the tokenizer of {model_dir} has no pad token; the learner pads its rows with it")
-    if sharded:  # loaded on the CPU: only each rank's shards go to its device
-        return ShardedLearner(load_policy(model_dir), load_policy(model_dir), pad, learner_settings(job),
-                              processor=processor, device=device)
+    if sharded:  # rank 0 reads the weights; each rank gets only its shards, on its device
+        return ShardedLearner.from_pretrained(model_dir, pad, learner_settings(job), processor=processor,
+                                              device=device)
     return Learner(load_policy(model_dir).to(device), load_policy(model_dir).to(device), pad, learner_settings(job),
                    processor=processor)
 

@@ -61,6 +61,22 @@ def frameless_groups():
     return [TrainGroup([7, 8, 9], [[10, 11], [13]], [0.0, 1.0]), TrainGroup([7, 9], [[12, 14, 15], [11]], [0.7, 0.1])]
 
 
+def write_checkpoint(model, out: str, name: str) -> None:
+    """`model` saved whole to `<out>/<name>`, and its config alone to `<out>/<name>-config-only`
+    (the dir rank 1 loads from: it must read no weights)."""
+    import shutil
+
+    model.save_pretrained(os.path.join(out, name))
+    os.makedirs(os.path.join(out, f"{name}-config-only"))
+    shutil.copy(os.path.join(out, name, "config.json"), os.path.join(out, f"{name}-config-only"))
+
+
+def from_checkpoint(out: str, name: str, rank: int, **kwargs) -> ShardedLearner:
+    """`ShardedLearner.from_pretrained` where only rank 0's dir holds the weights."""
+    model_dir = os.path.join(out, name if rank == 0 else f"{name}-config-only")
+    return ShardedLearner.from_pretrained(model_dir, PAD, LearnerSettings(**SETTINGS), **kwargs)
+
+
 def write_vlm_frames(out: str) -> None:
     from tests.learner.tiny_vlm import write_frames
 
@@ -135,8 +151,24 @@ def run(rank: int, world: int, port: int, out: str) -> None:
         sharded = ShardedLearner(tuned, copy.deepcopy(tuned), PAD, LearnerSettings(**SETTINGS))
         policy = sharded.cpu_policy()
         save("generation", None if policy is None else policy.generation_config.to_dict())
-        # a VLM (tiny Qwen2-VL): groups with and without frames
-        vlm = make_vlm()
+        # from a checkpoint dir (tied embeddings, its own generation config): rank 1 reads only the config
+        if rank == 0:  # meta models need their source on rank 0 (checked before any collective)
+            with torch.device("meta"):
+                meta = tiny_llama(0)
+            try:
+                ShardedLearner(meta, copy.deepcopy(meta), PAD, device="cpu")
+            except ValueError as exc:
+                save("no_source", str(exc))
+        loaded = from_checkpoint(out, "sft", rank)
+        metrics = iterate(loaded, three_groups())
+        policy = loaded.cpu_policy()
+        save("pretrained", {"metrics": metrics, "weights": loaded.export_weights(),
+                            "tied": loaded.policy.lm_head.weight is loaded.policy.model.embed_tokens.weight,
+                            "generation": None if policy is None else policy.generation_config.to_dict()})
+        # a VLM (tiny Qwen2-VL), from a checkpoint dir as above: groups with and without frames
+        from tests.learner.tiny_vlm import processor
+
+        vlm = from_checkpoint(out, "vlm_sft", rank, processor=processor())
         save("vlm", {"metrics": iterate(vlm, vlm_groups(out)), "weights": vlm.export_weights()})
         # a VLM mini-batch without frames: the vision tower gets no gradient, no AdamW state, no decay;
         # then a one-process VLM state taken after such a batch (no AdamW state for the tower) resumes

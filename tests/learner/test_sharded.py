@@ -12,10 +12,12 @@ import torch
 import torch.multiprocessing as mp
 
 from learner.learner import Learner, LearnerSettings
+from learner.model import load_policy
 from learner.sharded import share_bounds
 from services.local import free_port
 from tests.learner import sharded_ranks
 from tests.learner.test_learner import PAD, groups_of, tiny_llama
+from tests.learner.tiny_vlm import tiny_qwen2_vl
 
 WORLD = 2
 COMPARED = ("loss", "grad_norm", "kl_mean", "clip_frac", "ratio_mean", "ratio_max", "ratio_min",
@@ -28,7 +30,7 @@ def one_process(seed=0, tied=False) -> Learner:
 
 
 def one_process_vlm(**settings) -> Learner:
-    from tests.learner.tiny_vlm import processor, tiny_qwen2_vl
+    from tests.learner.tiny_vlm import processor
 
     policy = tiny_qwen2_vl()
     return Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**{**sharded_ranks.SETTINGS, **settings}),
@@ -42,6 +44,11 @@ def ranks(tmp_path_factory):
     sharded_ranks.iterate(resumed, sharded_ranks.three_groups())
     torch.save(resumed.state(), out / "one_process_state.pt")
     sharded_ranks.write_vlm_frames(str(out))
+    sft = tiny_llama(3, tied=True)
+    sft.generation_config.eos_token_id, sft.generation_config.temperature = [2, 7], 0.7
+    sft.generation_config.do_sample = True
+    sharded_ranks.write_checkpoint(sft, str(out), "sft")
+    sharded_ranks.write_checkpoint(tiny_qwen2_vl(), str(out), "vlm_sft")
     torch.save(one_process().state(), out / "empty_state.pt")  # before any step: no AdamW state
     frameless = one_process_vlm(weight_decay=0.1)  # after a batch without frames: no AdamW state for the tower
     sharded_ranks.iterate(frameless, sharded_ranks.frameless_groups())
@@ -147,6 +154,25 @@ def test_a_one_process_checkpoint_resumes_on_two_ranks(ranks):
     assert not math.isnan(expected["loss"])
 
 
+def test_from_pretrained_reads_the_weights_on_rank_zero_only(ranks):
+    """Rank 1 is given a dir that holds only config.json: both models are built on the meta device
+    and every rank's shards, and buffers in no state dict (RoPE's inv_freq), come from rank 0. The
+    step is that of a one-process learner loaded from the dir; tied embeddings stay tied and the
+    checkpoint policy keeps the dir's generation config."""
+    load, _, out = ranks
+    policy = load_policy(f"{out}/sft")
+    single = Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**sharded_ranks.SETTINGS))
+    expected = sharded_ranks.iterate(single, sharded_ranks.three_groups())
+    for rank in range(WORLD):
+        got = load("pretrained", rank)
+        assert_metrics_match(got["metrics"], expected)
+        assert got["tied"]
+    got = load("pretrained", 0)
+    assert_weights_match(got["weights"], single.export_weights())
+    assert (got["generation"]["eos_token_id"], got["generation"]["temperature"]) == ([2, 7], 0.7)
+    assert "source" in load("no_source", 0)
+
+
 def test_bfloat16_passes_over_float32_shards(ranks):
     """compute_dtype bfloat16: FSDP gathers bfloat16 copies for the passes (every Linear computes in
     bfloat16) while the shards, AdamW's moments and the gathered weights stay float32; the step is
@@ -170,10 +196,11 @@ def test_bfloat16_passes_over_float32_shards(ranks):
 
 
 def test_a_vlm_trains_on_two_ranks_as_in_one_process(ranks):
-    """A tiny Qwen2-VL, groups with and without frames (rank 1's share has none, its padding pass
-    has some): its decoder layers are FSDP units, the vision tower is in the root, which every pass
-    gathers and gives a gradient (zero where unused), so the collectives match; the step is the
-    one-process VLM learner's. With the vision blocks as units, gloo aborted on a size mismatch."""
+    """A tiny Qwen2-VL from a checkpoint dir (`from_pretrained`: rank 1 reads only its config),
+    groups with and without frames (rank 1's share has none, its padding pass has some): its
+    decoder layers are FSDP units, the vision tower is in the root, which every pass gathers and
+    gives a gradient (zero where unused), so the collectives match; the step is the one-process
+    VLM learner's. With the vision blocks as units, gloo aborted on a size mismatch."""
     load, _, out = ranks
     single = one_process_vlm()
     expected = sharded_ranks.iterate(single, sharded_ranks.vlm_groups(out))
