@@ -1,14 +1,19 @@
 """Where the learner lives (`optim.device`) and what it hands out: CPU tensors whatever its device.
 
 The CPU tests check the rules and the copies; the CUDA tests (marked `gpu`, skipped where torch sees
-no GPU) check that a learner on a GPU computes what the CPU learner computes and hands out CPU
-tensors only, so a driver without a GPU can hold its state and policy.
+no GPU) check that a learner on a GPU, in one process or sharded over NCCL ranks, computes what the
+CPU learner computes and hands out CPU tensors only, so a driver without a GPU can hold its state
+and policy.
 """
 import copy
+import datetime
 import io
+import os
 
 import pytest
 import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
 from pydantic import ValidationError
 
 from learner.learner import Learner, LearnerSettings, module_copy
@@ -214,3 +219,64 @@ def test_a_cuda_learner_hands_out_cpu_tensors_and_resumes_from_them():
     assert ma.keys() == mb.keys() and all(mb[k] == pytest.approx(ma[k], rel=1e-6, abs=1e-7) for k in ma)
     for name, value in weights(gpu.policy).items():
         torch.testing.assert_close(weights(resumed.policy)[name], value, atol=1e-6, rtol=1e-6)
+
+
+def sharded_rank(rank: int, world: int, port: int, model_dir: str, out: str, backend: str = "nccl") -> None:
+    """One rank of a `ShardedLearner` group on GPU `rank` (NCCL): one iteration in float32 and one in
+    bfloat16, from the checkpoint dir as a job's learner loads it; rank 0 saves what it gathered.
+    (`backend` gloo runs the same on CPU ranks: how the test was tried where no GPU was lent.)"""
+    from learner.sharded import ShardedLearner
+    from tests.learner import sharded_ranks
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    device = torch.device("cuda", rank) if backend == "nccl" else torch.device("cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    dist.init_process_group(backend, rank=rank, world_size=world, timeout=datetime.timedelta(seconds=120))
+    try:
+        for dtype in ("float32", "bfloat16"):
+            settings = LearnerSettings(**{**sharded_ranks.SETTINGS, "compute_dtype": dtype})
+            learner = ShardedLearner.from_pretrained(model_dir, PAD, settings, device=device)
+            shard_devices = {p.to_local().device.type for p in learner.policy.parameters()}
+            metrics = sharded_ranks.iterate(learner, sharded_ranks.three_groups())
+            weights, state, policy = learner.export_weights(), learner.state(), learner.cpu_policy()
+            if rank == 0:
+                torch.save({"metrics": metrics, "weights": weights, "state": state, "policy": policy,
+                            "shard_devices": shard_devices}, os.path.join(out, f"{dtype}.pt"))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.gpu
+@cuda
+def test_a_sharded_learner_on_nccl_ranks_computes_what_the_cpu_learner_does(tmp_path):
+    """`ShardedLearner` over every visible GPU (up to 2; one GPU is a group of one): shards on the
+    GPUs, what it hands out on the CPU, and the step the one-process CPU learner takes, in float32
+    (within GPU rounding) and in bfloat16 (the same direction)."""
+    from learner.model import load_policy
+    from services.local import free_port
+    from tests.learner import sharded_ranks
+
+    world = min(torch.cuda.device_count(), 2)
+    tiny_llama(3, tied=True).save_pretrained(tmp_path / "sft")
+    mp.spawn(sharded_rank, args=(world, free_port(), str(tmp_path / "sft"), str(tmp_path)), nprocs=world)
+    policy = load_policy(tmp_path / "sft")
+    start = weights(policy)
+    cpu = Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(**sharded_ranks.SETTINGS))
+    expected = sharded_ranks.iterate(cpu, sharded_ranks.three_groups())
+    exact = cpu.export_weights()
+    for dtype in ("float32", "bfloat16"):
+        got = torch.load(tmp_path / f"{dtype}.pt", weights_only=False)
+        assert got["shard_devices"] == {"cuda"}, dtype
+        assert all(t.device.type == "cpu" for t in [*every_tensor(got["state"]), *got["weights"].values(),
+                                                     *tensors_of(got["policy"])]), dtype
+        assert got["metrics"]["steps_taken"] == 1 and got["metrics"]["first_step_ratio_dev"] == 0.0, dtype
+        tolerance = 1e-4 if dtype == "float32" else 5e-3
+        assert got["metrics"]["grad_norm"] == pytest.approx(expected["grad_norm"], rel=tolerance), dtype
+        moved = torch.cat([(got["weights"][k] - start[k]).flatten() for k in start])
+        wanted = torch.cat([(exact[k] - start[k]).flatten() for k in start])
+        assert float(torch.nn.functional.cosine_similarity(moved, wanted, dim=0)) > 0.9, dtype
+        if dtype == "float32":  # as test_a_cuda_learner_computes_what_the_cpu_learner_does: AdamW's sign flips
+            diffs = (moved - wanted).abs()
+            assert float((diffs > 1e-4).float().mean()) < 1e-3 and float(diffs.max()) <= 2 * 3e-3 + 1e-6
+        assert same(weights(got["policy"]), got["weights"]), dtype
