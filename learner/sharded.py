@@ -174,7 +174,8 @@ class ShardedLearner(Learner):
         """Policy and reference from one HF-layout checkpoint dir (`learner.model.load_policy`'s),
         in host memory only once per group: rank 0 reads the weights, the other ranks only the
         config, and every rank builds both models on the meta device and receives its shards from
-        rank 0. (Loading whole models on every rank would need two float32 copies per rank.)"""
+        rank 0. (Loading whole models on every rank takes two float32 copies of host memory per
+        rank where the checkpoint is in another dtype, e.g. bfloat16; bench/bench_learner_sharded.py.)"""
         from transformers import AutoConfig, AutoModelForCausalLM, AutoModelForImageTextToText
 
         from learner.model import is_vlm_config, load_policy

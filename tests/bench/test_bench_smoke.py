@@ -11,8 +11,8 @@ import os
 import pytest
 import torch
 
-from bench import (bench_e2e, bench_engine, bench_latency, bench_learner, bench_learner_vlm, bench_scoring,
-                   bench_weight_push, experiment, report, search_probe)
+from bench import (bench_e2e, bench_engine, bench_latency, bench_learner, bench_learner_sharded, bench_learner_vlm,
+                   bench_scoring, bench_weight_push, experiment, report, search_probe)
 from bench.common import (Run, Stopwatch, TimedEngine, check_payload, cpu_label, fmt, format_table, machine_line,
                           mean_spread, percentile, ratio, summary_stats, target, write_json)
 
@@ -248,6 +248,30 @@ def test_the_vlm_learner_bench_runs_and_counts_the_frames_each_side_encodes(tmp_
     doc = (tmp_path / "RESULTS.md").read_text()
     assert report.VLM_BEGIN in doc and "synthetic Qwen2-VL" in doc
     assert f"| learner_vlm | {payload['targets'][0]['target']} | {r['learner_over_bare']:.3f} | >= 0.7 |" in doc
+
+
+def test_the_sharded_learner_bench_measures_both_starts_of_a_two_rank_group(tmp_path, capsys):
+    """A tiny Llama (hidden 64, 1 layer, vocab 128, untied): 2 x 128 x 64 (embeddings, head) +
+    4 x 64 x 64 (attention, one 64-wide head) + 3 x 64 x 128 (MLP) + 3 x 64 (norms) = 57,536
+    parameters. Each way's ranks hold disjoint shards of policy and reference: twice the model."""
+    out = tmp_path / "learner_sharded.json"
+    bench_learner_sharded.main(["--hidden", "64", "--layers", "1", "--vocab", "128", "--out", str(out),
+                                "--doc", str(tmp_path / "RESULTS.md")])
+    payload = json.loads(out.read_text())
+    check_payload(payload)
+    r = payload["results"]
+    assert r["model_bytes"] == 57_536 * 4 and r["world"] == 2
+    for method in ("whole", "from_pretrained"):
+        ranks = r["ranks"][method]
+        assert [x["rank"] for x in ranks] == [0, 1]
+        assert sum(x["local_shard_bytes"] for x in ranks) == 2 * r["model_bytes"]
+        assert all(x["peak_copies"] == x["peak_bytes"] / r["model_bytes"] and x["peak_bytes"] >= x["held_bytes"]
+                   for x in ranks)
+    peak = {m: sum(x["peak_bytes"] for x in r["ranks"][m]) for m in ("whole", "from_pretrained")}
+    assert r["group_peak_ratio"] == pytest.approx(peak["from_pretrained"] / peak["whole"])
+    assert "from_pretrained / whole on every rank" in capsys.readouterr().out
+    doc = (tmp_path / "RESULTS.md").read_text()
+    assert report.SHARDED_BEGIN in doc and f"from_pretrained / whole {r['group_peak_ratio']:.3f}" in doc
 
 
 # --------------------------------------------------------------------------------------- e2e
