@@ -254,7 +254,8 @@ def render_learner_sharded(payload: dict) -> str:
 
 def _learner_sharded_numbers(r: dict) -> str:
     def peaks(method):
-        return ", ".join(f"rank {x['rank']} {x['peak_copies']:.2f} ({x['held_copies']:.2f} held)" for x in r["ranks"][method])
+        return ", ".join(f"rank {x['rank']} {x['peak_copies']:.2f} ({x['held_copies']:.2f} held)"
+                         for x in r["ranks"][method])
 
     return (f"{r['model_bytes'] / 1e6:.0f} MB model, {r['world']} gloo ranks; peak host memory in model copies: "
             f"whole on every rank {peaks('whole')}; from_pretrained {peaks('from_pretrained')}; group peak "
