@@ -258,7 +258,7 @@ def _learner_sharded_numbers(r: dict) -> str:
                          for x in r["ranks"][method])
 
     return (f"{r['model_bytes'] / 1e6:.0f} MB model, {r['world']} gloo ranks; peak host memory in model copies: "
-            f"whole on every rank {peaks('whole')}; from_pretrained {peaks('from_pretrained')}; group peak "
+            f"whole on every rank: {peaks('whole')}; from_pretrained: {peaks('from_pretrained')}; group peak "
             f"from_pretrained / whole {r['group_peak_ratio']:.3f}")
 
 
