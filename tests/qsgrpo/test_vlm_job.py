@@ -7,6 +7,7 @@ every group has spread and every update moves the weights."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -141,6 +142,8 @@ def test_the_frame_check_names_the_first_unreadable_frame_and_stops_there(vlm_po
 
     def counted(frame):
         decoded.append(frame)
+        if "good-" in frame:  # a decode that takes a while: without the cancel all 30 would run (1.5 s)
+            time.sleep(0.05)
         return real(frame)
 
     monkeypatch.setattr(qsgrpo.run, "_decode_error", counted)
@@ -153,7 +156,9 @@ def test_the_frame_check_names_the_first_unreadable_frame_and_stops_there(vlm_po
             split[0].input, frames=[str(copy)])))
     with pytest.raises(ValueError, match="sample first: frame"):
         refuse_unreadable_frames(many, 4, threads=1)
-    assert len(decoded) < 10  # of 31: the rest were cancelled
+    # of 31: the one thread had started at most a few more when the error reached the caller (it
+    # took 12 of the fast decodes once on a loaded host; at 50 ms each, 10 need 0.45 s of delay)
+    assert len(decoded) < 10
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the CPU install's refusal")
