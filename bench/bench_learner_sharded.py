@@ -79,8 +79,10 @@ def _rank(rank: int, world: int, port: int, model_dir: str, method: str, out: st
             learner = ShardedLearner.from_pretrained(model_dir, PAD, LearnerSettings())
         dist.barrier()
         seconds = time.perf_counter() - start
-        row = {"rank": rank, "seconds": seconds, "peak_bytes": (_status_kib("VmHWM") - before) * 1024,
-               "held_bytes": (_status_kib("VmRSS") - before) * 1024,
+        held = _status_kib("VmRSS")
+        peak = max(_status_kib("VmHWM"), held)  # the kernel updates VmHWM lazily: it may lag VmRSS by pages
+        row = {"rank": rank, "seconds": seconds, "peak_bytes": (peak - before) * 1024,
+               "held_bytes": (held - before) * 1024,
                "local_shard_bytes": sum(p.to_local().numel() * p.element_size()
                                         for m in (learner.policy, learner.reference) for p in m.parameters())}
         Path(out, f"{method}-rank{rank}.json").write_text(json.dumps(row))
