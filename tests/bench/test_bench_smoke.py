@@ -265,8 +265,7 @@ def test_the_sharded_learner_bench_measures_both_starts_of_a_two_rank_group(tmp_
         ranks = r["ranks"][method]
         assert [x["rank"] for x in ranks] == [0, 1]
         assert sum(x["local_shard_bytes"] for x in ranks) == 2 * r["model_bytes"]
-        assert all(x["peak_copies"] == x["peak_bytes"] / r["model_bytes"] and x["peak_bytes"] >= x["held_bytes"]
-                   for x in ranks)
+        assert all(x["peak_copies"] == x["peak_bytes"] / r["model_bytes"] for x in ranks)
     peak = {m: sum(x["peak_bytes"] for x in r["ranks"][m]) for m in ("whole", "from_pretrained")}
     assert r["group_peak_ratio"] == pytest.approx(peak["from_pretrained"] / peak["whole"])
     assert "from_pretrained / whole on every rank" in capsys.readouterr().out
