@@ -134,6 +134,17 @@ def _receive(root: _Passes, source: torch.nn.Module | None, device: torch.device
             dist.broadcast(buffer, src=0)
 
 
+def _copy_shards(received: _Passes, root: _Passes, device: torch.device) -> None:
+    """Fill `root`, sharded on the meta device like `received` (the same model class and config, on
+    the same mesh), with `received`'s values: each rank copies its own shards and buffers, with no
+    collective."""
+    root.to_empty(device=device)
+    with torch.no_grad():
+        pairs = zip([*root.parameters(), *root.buffers()], [*received.parameters(), *received.buffers()], strict=True)
+        for mine, theirs in pairs:
+            mine.copy_(theirs)
+
+
 class ShardedLearner(Learner):
     """One rank of a data-parallel, FSDP-sharded learner; see the module docstring."""
 
@@ -161,9 +172,9 @@ class ShardedLearner(Learner):
         reference.eval().requires_grad_(False)
         dtype = (settings or LearnerSettings()).compute_dtype
         self._passes = {id(policy): shard(policy, mesh, dtype), id(reference): shard(reference, mesh, dtype)}
-        if on_meta:
-            for model in (policy, reference):
-                _receive(self._passes[id(model)], source, device)
+        if on_meta:  # rank 0's weights cross the group once: the reference's shards are the policy's
+            _receive(self._passes[id(policy)], source, device)
+            _copy_shards(self._passes[id(policy)], self._passes[id(reference)], device)
         super().__init__(policy, reference, pad_id, settings, version, processor)
         self._frame_params = [policy.get_parameter(name) for name in self._passes[id(policy)].frame_names]
         self._round = None  # (n groups, padding passes, padding batch, any frames) of the update in progress
