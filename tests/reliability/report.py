@@ -3,7 +3,7 @@ scenarios (tests/reliability, through pytest) and regenerate docs/RELIABILITY.md
 measured. No figure in that file is typed by hand: each comes from a `figures` record a test wrote
 during this run (tests/reliability/conftest.py) or from pytest's own outcome of the test.
 
-`--fast` skips the tests marked `slow` (the driver crash and actor death scenarios, which start
+`--fast` skips the tests marked `slow` (the driver crash and Ray resume scenarios, which start
 real jobs on a Ray cluster); their rows then say "not run". The run's exit code is pytest's.
 """
 from __future__ import annotations
@@ -25,8 +25,7 @@ from tests.reliability.helpers import OUT_ENV, REPO
 SCENARIOS = [  # (test file, what it proves)
     ("test_redis_restart.py", "Redis SIGKILLed twice mid-job and restarted (AOF, appendfsync always)"),
     ("test_driver_crash.py", "Job driver SIGKILLed mid-run, resumed through POST /jobs/{id}/resume"),
-    ("test_actor_death.py", "Rollout actor SIGKILLed mid-iteration during a whole training loop"),
-    ("test_ray_resume.py", "Ray job (rollout + learner actors) stopped, its actors killed, resumed; an actor SIGKILLed after"),
+    ("test_ray_resume.py", "Ray job (rollout + learner actors) stopped, its actors killed, resumed; a rollout actor SIGKILLed mid-iteration after"),
     ("test_ray_head_restart.py", "Ray head and the job's driver SIGKILLed, a new head started, the job resumed on it"),
     ("test_buffer_load.py", "8 processes x 5,000 compare-and-set writes on 100 keys"),
     ("test_api_fuzz.py", "schemathesis against the API's own OpenAPI schema, live uvicorn + Redis"),

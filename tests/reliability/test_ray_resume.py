@@ -1,24 +1,28 @@
 """A Ray job (rollout actors, learner actor) stopped, its processes gone, resumed from its checkpoint,
 with a rollout actor killed mid-iteration after the resume, ends with exactly the weights of the
-same job run straight through (issue 7 item 2, on the Ray backend). Marked `slow`: three
+same job run straight through (issue 7 items 2 and 3, on the Ray backend). Marked `slow`: three
 `qsgrpo.run.run_training` calls with `ray.backend = "ray"` on a local Ray cluster, each with two
 rollout actors (real vLLM engines on the tiny toy policy), a learner actor and a real Redis buffer.
 
 Runs (the same config and seed; delta_hq lowered to 0.2 so that the tiny toy writes buffer entries
 and later iterations take the cache branch, SPEC 4):
-- straight: iterations 1..4 with no fault.
+- straight: iterations 1..5 with no fault.
 - interrupted: stopped cooperatively after the step-2 checkpoint (`should_stop`), then every actor
   of the job is killed (what the death of a job's driver does to its non-detached actors); a second
   `run_training(..., resume=True)` restores the learner actor from the checkpoint, pushes its
-  weights to two fresh rollout actors and runs iterations 3 and 4; during iteration 4's rollout
-  rollout actor 1 is SIGKILLed once busy (Ray restarts it, its shard is retried).
+  weights to two fresh rollout actors and runs iterations 3 to 5; during iteration 4's rollout
+  rollout actor 1 is SIGKILLed once busy (Ray restarts it, its shard is retried), and iteration 5
+  runs on the restarted actor.
 Checked: the same reward means per iteration, and the checkpoint weights at step 2 and the final
-weights equal to the straight run's, tensor for tensor; the training moved them (not a no-op
-update: max |change| from the SFT policy above 1e-4 at both steps); the buffer held entries at the
-stop, still holds them (same or better) at the end, and the resumed iterations read them (buffer
-hits); the metrics series is 1..4 once each and counts one actor retry, in iteration 4. Placement:
-every run's rollout actors run in its one placement group (`services.ray_backend.JobPlacement`),
-the restarted actor in it too, and the group is removed when the run returns.
+weights equal to the straight run's, tensor for tensor (so no sample of the retried shard was
+dropped or drawn differently); the training moved them (not a no-op update: max |change| from the
+SFT policy above 1e-4 at both steps); the buffer held entries at the stop, still holds them (same
+or better) at the end, and the resumed iterations read them (buffer hits); the metrics series is
+1..5 once each, one group per sample of every mini-batch, one policy version per iteration, and
+counts one actor retry, in iteration 4, and one restart from then on; the killed actor came back as
+a new process that holds the current weights, the other kept its process. Placement: every run's
+rollout actors run in its one placement group (`services.ray_backend.JobPlacement`), the restarted
+actor in it too, and the group is removed when the run returns.
 Measured: without the per-shard seeds (`shard_seed`) the reward means already differ in
 iteration 3, the first after the resume.
 Why it holds: the mini-batch of an iteration depends on (seed, iteration) (qsgrpo.loop.minibatch),
@@ -43,7 +47,7 @@ from tests.reliability.helpers import policy_weights
 from tests.services.test_ray_placement import state_of
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
-ITERATIONS, STOP_AFTER, KILL_IN = 4, 2, 4
+ITERATIONS, STOP_AFTER, KILL_IN = 5, 2, 4
 ACTORS = 2
 
 
@@ -121,32 +125,39 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     snapshot = store.hgetall(key)
 
     crashes: list[KillWhenBusy] = []
+    identities: dict[int, list[dict]] = {}  # step -> each rollout actor's ready() after that iteration
+    ended_at: dict[int, float] = {}  # step -> when its iteration ended (its weights pushed)
 
-    def kill_next_rollout(step: int, metrics: dict) -> None:
+    def kill_and_look(step: int, metrics: dict) -> None:
+        ended_at[step] = time.monotonic()
+        identities[step] = [ray.get(ray.get_actor(f"{job.name}-rollout-{i}").ready.remote()) for i in range(ACTORS)]
         if step == KILL_IN - 1:  # iteration KILL_IN starts next: its rollout is what the thread sees
-            crash = KillWhenBusy(ray.get(ray.get_actor(f"{job.name}-rollout-1").ready.remote())["pid"])
+            crash = KillWhenBusy(identities[step][1]["pid"])
             crash.start()
             crashes.append(crash)
-
-    after_kill: list[tuple[str, list]] = []
-
-    def kill_then_look(step: int, metrics: dict) -> None:
-        kill_next_rollout(step, metrics)
         if step == KILL_IN:
             after_kill.append(groups_of(job.name))
 
-    second = run_training(job, resume=True, on_iteration=kill_then_look)
+    after_kill: list[tuple[str, list]] = []
+    second = run_training(job, resume=True, on_iteration=kill_and_look)
     group, actors = after_kill[0]
     assert actors == [group] * ACTORS  # the restarted actor went back into its bundle
     kill_job_actors(job.name)
     assert second["state"] == "succeeded" and second["step"] == ITERATIONS and second["resumed_from"] == STOP_AFTER
     assert len(crashes) == 1
     crashes[0].join(timeout=10)
-    assert crashes[0].killed_at is not None
+    killed_at = crashes[0].killed_at
+    assert killed_at is not None and ended_at[KILL_IN - 1] < killed_at < ended_at[KILL_IN]  # inside iteration 4
+    before, last = identities[KILL_IN - 1], identities[ITERATIONS]
+    assert last[0]["pid"] == before[0]["pid"] and last[1]["pid"] != before[1]["pid"]  # only the killed one is new
+    assert [a["version"] for a in last] == [ITERATIONS] * ACTORS  # the restarted actor holds the current weights
 
     series = read_metrics(job.out_dir)
-    assert [r["step"] for r in series] == list(range(1, ITERATIONS + 1))
-    assert [r["actor_retries"] for r in series] == [int(s == KILL_IN) for s in range(1, ITERATIONS + 1)]
+    steps = range(1, ITERATIONS + 1)
+    assert [r["step"] for r in series] == list(steps) and [r["version"] for r in series] == list(steps)
+    assert [r["groups"] for r in series] == [job.data.samples_per_iteration] * ITERATIONS  # no sample dropped
+    assert [r["actor_retries"] for r in series] == [int(s == KILL_IN) for s in steps]
+    assert [r["actor_restarts_total"] for r in series] == [int(s >= KILL_IN) for s in steps]  # per run: fresh at 3
     straight_series = read_metrics(straight.out_dir)
     assert [r["reward_mean"] for r in series] == [r["reward_mean"] for r in straight_series]
     assert sum(r["buffer_hits"] for r in series[STOP_AFTER:]) > 0  # the resumed run used the kept entries
@@ -164,5 +175,6 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     assert max_gap(policy_weights(job.out_dir, STOP_AFTER), at_stop) == 0.0
     assert max_gap(policy_weights(job.out_dir, ITERATIONS), final) == 0.0
     figures.update(job_stops_resumed=1, actor_deaths_survived=1, resumed_from_step=STOP_AFTER, iterations=ITERATIONS,
+                   actor_retries=[r["actor_retries"] for r in series], groups_per_iteration=[r["groups"] for r in series],
                    buffer_entries_at_stop=len(snapshot), buffer_entries_after=len(after),
                    max_weight_change_from_sft=moved[1], final_weights_equal_uninterrupted=True)
