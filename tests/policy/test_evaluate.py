@@ -18,18 +18,35 @@ from policy.tokenizer import load_tokenizer
 N = 6
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "policy", *args], capture_output=True, text=True,
-                          timeout=400, check=True)
+def _cli_runs(*commands: list[str]) -> list[str]:
+    """Run `python -m policy <args>` for each command at once (each one's engine decodes on one
+    thread, so two take the time of one on this 2-core machine); their stdouts, in order. A
+    command that fails raises CalledProcessError with its stderr."""
+    procs = [subprocess.Popen([sys.executable, "-m", "policy", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for args in commands]
+    outs = [proc.communicate(timeout=400) for proc in procs]
+    for args, proc, (stdout, stderr) in zip(commands, procs, outs):
+        if proc.returncode:
+            raise subprocess.CalledProcessError(proc.returncode, args, stdout, stderr)
+    return [stdout for stdout, _ in outs]
 
 
 @pytest.fixture(scope="module")
-def evaluated(toy_cache, toy_model_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("eval") / "metrics.json"
+def cli(toy_cache, toy_model_dir, tmp_path_factory):
+    """`policy evaluate` and `policy select-hard` (with its report) on the first N held-out samples."""
+    out = tmp_path_factory.mktemp("eval")
     split = toy_cache / "tiny" / "data" / "test.jsonl"
-    printed = _cli("evaluate", "--model", str(toy_model_dir), "--split", str(split), "--benchmark", "navsim",
-                   "--out", str(out), "--limit", str(N)).stdout
-    return json.loads(out.read_text()), printed, load_jsonl(split)[:N]
+    common = ["--model", str(toy_model_dir), "--split", str(split), "--benchmark", "navsim", "--limit", str(N)]
+    printed = _cli_runs(["evaluate", *common, "--out", str(out / "metrics.json")],
+                        ["select-hard", *common, "--out", str(out / "hard.jsonl"), "--pdms-threshold", "0.9",
+                         "--report", str(out / "report.json")])
+    return out, printed, load_jsonl(split)[:N]
+
+
+@pytest.fixture(scope="module")
+def evaluated(cli):
+    out, printed, samples = cli
+    return json.loads((out / "metrics.json").read_text()), printed[0], samples
 
 
 def _l2(poses, expert, points):
@@ -82,19 +99,16 @@ def test_evaluation_is_greedy(evaluated, toy_engine, toy_model_dir):
     assert again == [r["response"] for r in payload["per_sample"]]
 
 
-def test_select_hard_writes_the_hard_subset(toy_cache, toy_model_dir, tmp_path, evaluated):
-    split = toy_cache / "tiny" / "data" / "test.jsonl"
-    out, report = tmp_path / "hard.jsonl", tmp_path / "report.json"
-    printed = _cli("select-hard", "--model", str(toy_model_dir), "--split", str(split), "--benchmark", "navsim",
-                   "--out", str(out), "--limit", str(N), "--pdms-threshold", "0.9", "--report", str(report)).stdout
-    records = json.loads(report.read_text())["per_sample"]
+def test_select_hard_writes_the_hard_subset(cli, evaluated):
+    out, printed, _ = cli
+    records = json.loads((out / "report.json").read_text())["per_sample"]
     assert [r["response"] for r in records] == [r["response"] for r in evaluated[0]["per_sample"]]
     expected = [r["sample_id"] for r in records if not r["valid"] or r["pdms"] < 0.9]
-    hard = load_jsonl(out)
+    hard = load_jsonl(out / "hard.jsonl")
     assert [s.sample_id for s in hard] == expected
     by_id = {s.sample_id: s for s in evaluated[2]}
     assert all(s.to_dict() == by_id[s.sample_id].to_dict() for s in hard)
-    assert f"{len(expected)} of {N} samples are hard" in printed
+    assert f"{len(expected)} of {N} samples are hard" in printed[1]
 
 
 def test_hard_rules_follow_spec_7():
