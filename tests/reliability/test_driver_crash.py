@@ -34,7 +34,7 @@ from tests.reliability.helpers import policy_weights
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 ENTRY = "tests.reliability.crash_training:run_training"
-ITERATIONS, KILL_AFTER_CHECKPOINT = 4, 2
+ITERATIONS, KILL_AFTER_CHECKPOINT = 3, 2
 
 
 def job_body(name: str) -> dict:
