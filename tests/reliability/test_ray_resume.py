@@ -128,18 +128,22 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     identities: dict[int, list[dict]] = {}  # step -> each rollout actor's ready() after that iteration
     ended_at: dict[int, float] = {}  # step -> when its iteration ended (its weights pushed)
 
-    def kill_and_look(step: int, metrics: dict) -> None:
+    def look(step: int, metrics: dict) -> None:
         ended_at[step] = time.monotonic()
         identities[step] = [ray.get(ray.get_actor(f"{job.name}-rollout-{i}").ready.remote()) for i in range(ACTORS)]
-        if step == KILL_IN - 1:  # iteration KILL_IN starts next: its rollout is what the thread sees
-            crash = KillWhenBusy(identities[step][1]["pid"])
-            crash.start()
-            crashes.append(crash)
         if step == KILL_IN:
             after_kill.append(groups_of(job.name))
 
+    def arm_kill() -> bool:
+        """`should_stop`, which the loop asks right before each iteration's rollout (after the last
+        one's checkpoint): before iteration KILL_IN's, it sets the thread on rollout actor 1."""
+        if KILL_IN - 1 in ended_at and not crashes:
+            crashes.append(KillWhenBusy(identities[KILL_IN - 1][1]["pid"]))
+            crashes[0].start()
+        return False
+
     after_kill: list[tuple[str, list]] = []
-    second = run_training(job, resume=True, on_iteration=kill_and_look)
+    second = run_training(job, resume=True, on_iteration=look, should_stop=arm_kill)
     group, actors = after_kill[0]
     assert actors == [group] * ACTORS  # the restarted actor went back into its bundle
     kill_job_actors(job.name)
@@ -147,7 +151,7 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     assert len(crashes) == 1
     crashes[0].join(timeout=10)
     killed_at = crashes[0].killed_at
-    assert killed_at is not None and ended_at[KILL_IN - 1] < killed_at < ended_at[KILL_IN]  # inside iteration 4
+    assert killed_at is not None and killed_at < ended_at[KILL_IN]  # in iteration KILL_IN (armed just before it)
     before, last = identities[KILL_IN - 1], identities[ITERATIONS]
     assert last[0]["pid"] == before[0]["pid"] and last[1]["pid"] != before[1]["pid"]  # only the killed one is new
     assert [a["version"] for a in last] == [ITERATIONS] * ACTORS  # the restarted actor holds the current weights

@@ -276,23 +276,31 @@ def test_actors_share_the_memory_buffer(rollouts, tokenizer, samples, job):
     assert rollouts.buffer_size() == 2 + sum(g.buffer_event == "stored" for g in groups)
 
 
-def test_dead_actors_are_restarted_and_their_shards_retried_and_drawn_the_same(rollouts, samples):
+def test_dead_actors_are_restarted_and_their_shards_retried_and_drawn_the_same(rollouts, samples, tokenizer, job):
     # Seeded per shard (shard_seed): the same shards at the same version, once more on used actors
     # and once on actors that died (0 re-created with a fresh engine, 1 killed mid-shard and
     # restarted), draw exactly what they drew the first time; unseeded, each call would continue its
-    # actor's random stream. Same buffer state each time (empty; a retried shard reads the snapshot
-    # its call took before any shard started).
+    # actor's random stream. Same buffer state each time: one teacher entry in each actor's shard,
+    # so both branches are retried (a retried shard reads the snapshot its call took before any
+    # shard started).
     assert shard_seed(7, 2, ["a", "b"]) == shard_seed(7, 2, ["a", "b"]) != shard_seed(7, 3, ["a", "b"])
+    assert shard_seed(7, 2, ["a", "b"]) != shard_seed(7, 2, ["a", "c"])  # and of which samples the shard holds
+
+    def reset_buffer():
+        rollouts.buffer.clear()
+        for s in (samples[0], samples[3]):  # shards of 6 samples on two actors: [0, 3) and [3, 6)
+            assert rollouts.buffer.offer(teacher_entry(s, tokenizer, job))
+
     draws = []
     for _ in range(2):
-        rollouts.buffer.clear()
+        reset_buffer()
         groups, stats = rollouts.rollout(samples, 2)
         assert stats["actor_retries"] == 0
         draws.append(signature(groups))
     pids, ids = rollouts.pids(), list(rollouts.actor_ids)
     ray.kill(rollouts.actors[0])  # dead for good (no_restart): must be re-created under its name
     crash = KillWhenBusy(pids[1], timeout_s=60.0)  # crashes mid-iteration: Ray restarts it
-    rollouts.buffer.clear()
+    reset_buffer()
     crash.start()
     started = time.perf_counter()
     groups, stats = rollouts.rollout(samples, 2)
@@ -309,6 +317,7 @@ def test_dead_actors_are_restarted_and_their_shards_retried_and_drawn_the_same(r
     assert rollouts.actor_ids[0] != ids[0] and rollouts.actor_ids[1] == ids[1]  # re-created vs restarted
     assert ray.get(ray.get_actor("raytest-rollout-0").ready.remote())["actor_id"] == rollouts.actor_ids[0]
     draws.append(signature(groups))
+    assert [g[1] for g in draws[0]] == ["cache", "no_cache", "no_cache"] * 2
     assert draws[0] == draws[1] == draws[2]
     assert len({m[1] for g in draws[0] for m in g[4]}) > 1  # the texts differ: sampled, not greedy
 
