@@ -64,7 +64,7 @@ class Settings(BaseModel):
     @classmethod
     def _parsable_redis_url(cls, value: str) -> str:
         """Checked when the settings are built (the API and the driver build them at start), not at the
-        first request: a password with `/`, `#` or `@` pasted into the URL unencoded made every route a 500."""
+        first request: a password with `/` or `#` pasted into the URL unencoded made every route a 500."""
         from redis.connection import parse_url
 
         try:

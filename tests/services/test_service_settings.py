@@ -55,6 +55,17 @@ def test_an_unparsable_redis_url_is_refused_at_start_without_echoing_its_passwor
     assert Settings.from_env({"QSGRPO_REDIS_URL": "redis://:ab%2Fcd@redis:6379/0"}).redis_url.endswith("@redis:6379/0")
 
 
+def test_an_at_sign_or_colon_in_the_password_parses_as_part_of_it():
+    """deploy/README: only `/` and `#` unencoded in compose's pasted password stop the API; redis-py
+    splits the host off at the last `@` and the password off at the first `:`."""
+    from redis.connection import parse_url
+
+    for password in ("ab@cd", "ab:cd"):
+        url = Settings.from_env({"QSGRPO_REDIS_URL": f"redis://:{password}@redis:6379/0"}).redis_url
+        assert {k: parse_url(url)[k] for k in ("password", "host", "port")} == {"password": password, "host": "redis",
+                                                                               "port": 6379}
+
+
 def test_a_local_driver_gets_the_settings_it_needs_but_not_the_api_token(monkeypatch):
     from services.launcher import driver_env, subprocess_env
 
