@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -18,17 +19,16 @@ from policy.tokenizer import load_tokenizer
 N = 6
 
 
+def _cli(*args) -> str:
+    return subprocess.run([sys.executable, "-m", "policy", *args], capture_output=True, text=True,
+                          timeout=400, check=True).stdout
+
+
 def _cli_runs(*commands: list[str]) -> list[str]:
-    """Run `python -m policy <args>` for each command at once (each one's engine decodes on one
-    thread, so two take the time of one on this 2-core machine); their stdouts, in order. A
-    command that fails raises CalledProcessError with its stderr."""
-    procs = [subprocess.Popen([sys.executable, "-m", "policy", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True) for args in commands]
-    outs = [proc.communicate(timeout=400) for proc in procs]
-    for args, proc, (stdout, stderr) in zip(commands, procs, outs):
-        if proc.returncode:
-            raise subprocess.CalledProcessError(proc.returncode, args, stdout, stderr)
-    return [stdout for stdout, _ in outs]
+    """`_cli` for each command at once (each one's engine decodes on one thread, so two take the
+    time of one on this 2-core machine); their stdouts, in order."""
+    with ThreadPoolExecutor(len(commands)) as pool:
+        return list(pool.map(lambda args: _cli(*args), commands))
 
 
 @pytest.fixture(scope="module")
