@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from tests.reliability.helpers import OUT_ENV
-from tests.services.conftest import api_factory, local_ray, ray_head  # noqa: F401
+from tests.services.conftest import _local_ray_session, api_factory, local_ray, ray_head  # noqa: F401
 
 
 @pytest.fixture

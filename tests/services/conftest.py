@@ -5,9 +5,12 @@ functions of `services.local` (the README's quick start).
 - `ray_head` (session): `ray start --head --block` with token auth (a random RAY_AUTH_TOKEN), its
   GCS on a free port (not 6379), every other Ray port free, in a short temp dir; fast metrics
   reporting and no drain at shutdown. Training drivers it runs use `FAKE_ITER_S` per iteration.
-- `local_ray` (module): a new local Ray for the test module (`address="local"`, 2 CPUs, no
-  dashboard, namespace `qsgrpo-<module>`; its GCS takes a random free port, never Redis's 6379),
-  workers importing this checkout single-threaded; shut down after the module.
+- `local_ray` (module): a local Ray in this process (`address="local"`, 2 CPUs, no dashboard,
+  namespace `qsgrpo-tests`; its GCS takes a random free port, never Redis's 6379), workers
+  importing this checkout single-threaded. The first module that asks starts it and the session's
+  end shuts it down (a cluster start and stop cost about 10 s of this 2-core machine each); after
+  every module, each actor it left under a name and each placement group it left is removed, and
+  the fixture waits until all 2 CPUs are free again, so each module starts on an empty cluster.
 - `api_factory` (module): starts `python -m services` against that Ray head and Redis with its
   own key prefix and data root; `api.restart()` kills (SIGKILL) and restarts it on the same port.
 """
@@ -43,18 +46,51 @@ class RayHead:
         return {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": self.token}
 
 
+LOCAL_RAY_CPUS = 2
+
+
+@pytest.fixture(scope="session")
+def _local_ray_session():
+    """Shuts down at the session's end the local Ray that `local_ray` started (if one is still up)."""
+    yield
+    import sys
+
+    if "ray" in sys.modules and sys.modules["ray"].is_initialized():
+        sys.modules["ray"].shutdown()
+
+
 @pytest.fixture(scope="module")
-def local_ray(request):
+def local_ray(_local_ray_session):
     import ray
 
-    started = time.perf_counter()
-    env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
-    namespace = "qsgrpo-" + request.module.__name__.rsplit(".", 1)[-1].replace("_", "-")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, namespace=namespace,
-             runtime_env={"env_vars": env})
-    print(f"ray.init: {time.perf_counter() - started:.1f} s, GCS {ray.get_runtime_context().gcs_address}")
+    if not ray.is_initialized():  # the first module to ask, or the first after one that needed another shape
+        started = time.perf_counter()
+        env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
+        ray.init(address="local", num_cpus=LOCAL_RAY_CPUS, include_dashboard=False, log_to_driver=False,
+                 namespace="qsgrpo-tests", runtime_env={"env_vars": env})
+        print(f"ray.init: {time.perf_counter() - started:.1f} s, GCS {ray.get_runtime_context().gcs_address}")
     yield
-    ray.shutdown()
+    empty_local_ray()
+
+
+def empty_local_ray(timeout_s: float = 60.0) -> None:
+    """Kill every named actor and remove every placement group still on the local Ray, then wait
+    until all its CPUs are free (a kill and a removal are released asynchronously)."""
+    import ray
+    from ray.util.placement_group import PlacementGroup, remove_placement_group
+
+    for name in ray.util.list_named_actors():
+        try:
+            ray.kill(ray.get_actor(name))
+        except ValueError:  # gone meanwhile
+            pass
+    for group_id, group in ray.util.placement_group_table().items():
+        if group["state"] != "REMOVED":
+            remove_placement_group(PlacementGroup(ray.PlacementGroupID(bytes.fromhex(group_id))))
+    deadline = time.monotonic() + timeout_s
+    while ray.available_resources().get("CPU", 0.0) < LOCAL_RAY_CPUS:
+        assert time.monotonic() < deadline, f"the local Ray still holds CPUs: {ray.available_resources()}"
+        time.sleep(0.1)
 
 
 def head_env(token: str) -> dict[str, str]:

@@ -63,6 +63,10 @@ def test_bad_wire_dtype_is_an_error_not_garbage():
 
 @pytest.fixture(scope="module")
 def local_ray():
+    """A local Ray of its own (1 CPU, an 80 MiB object store); the shared one of
+    tests/services/conftest.py, if up, is shut down first (the next module that asks starts it again)."""
+    if ray.is_initialized():
+        ray.shutdown()
     ray.init(address="local", num_cpus=1, object_store_memory=80 << 20, include_dashboard=False,
              log_to_driver=False, namespace="test-wire",
              runtime_env={"env_vars": {"PYTHONPATH": str(Path(__file__).resolve().parents[2])}})
