@@ -7,8 +7,8 @@ functions of `services.local` (the README's quick start).
   reporting and no drain at shutdown. Training drivers it runs use `FAKE_ITER_S` per iteration.
 - `local_ray` (module): a local Ray in this process (`address="local"`, 2 CPUs, no dashboard,
   namespace `qsgrpo-tests`; its GCS takes a random free port, never Redis's 6379), workers
-  importing this checkout single-threaded. The first module that asks starts it and the session's
-  end shuts it down (a cluster start and stop cost about 10 s of this 2-core machine each); after
+  importing this checkout single-threaded. The first module that asks starts it, for the whole
+  session (a cluster start and stop cost about 10 s of this 2-core machine each); after
   every module, each actor it left under a name and each placement group it left is removed, and
   the fixture waits until all 2 CPUs are free again, so each module starts on an empty cluster.
 - `api_factory` (module): starts `python -m services` against that Ray head and Redis with its
@@ -51,24 +51,19 @@ LOCAL_RAY_CPUS = 2
 
 @pytest.fixture(scope="session")
 def _local_ray_session():
-    """Shuts down at the session's end the local Ray that `local_ray` started (if one is still up)."""
-    yield
-    import sys
+    import ray
 
-    if "ray" in sys.modules and sys.modules["ray"].is_initialized():
-        sys.modules["ray"].shutdown()
+    started = time.perf_counter()
+    env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
+    ray.init(address="local", num_cpus=LOCAL_RAY_CPUS, include_dashboard=False, log_to_driver=False,
+             namespace="qsgrpo-tests", runtime_env={"env_vars": env})
+    print(f"ray.init: {time.perf_counter() - started:.1f} s, GCS {ray.get_runtime_context().gcs_address}")
+    yield
+    ray.shutdown()
 
 
 @pytest.fixture(scope="module")
 def local_ray(_local_ray_session):
-    import ray
-
-    if not ray.is_initialized():  # the first module to ask, or the first after one that needed another shape
-        started = time.perf_counter()
-        env = {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "VLLM_LOGGING_LEVEL": "WARNING"}
-        ray.init(address="local", num_cpus=LOCAL_RAY_CPUS, include_dashboard=False, log_to_driver=False,
-                 namespace="qsgrpo-tests", runtime_env={"env_vars": env})
-        print(f"ray.init: {time.perf_counter() - started:.1f} s, GCS {ray.get_runtime_context().gcs_address}")
     yield
     empty_local_ray()
 

@@ -2,7 +2,6 @@
 without a copy (issue 6, weight push; the bandwidth itself is bench/bench_weight_push.py's)."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -59,19 +58,6 @@ def test_bad_wire_dtype_is_an_error_not_garbage():
     wire.dtypes["w"] = "no_such_dtype"
     with pytest.raises(AttributeError):
         from_wire(wire)
-
-
-@pytest.fixture(scope="module")
-def local_ray():
-    """A local Ray of its own (1 CPU, an 80 MiB object store); the shared one of
-    tests/services/conftest.py, if up, is shut down first (the next module that asks starts it again)."""
-    if ray.is_initialized():
-        ray.shutdown()
-    ray.init(address="local", num_cpus=1, object_store_memory=80 << 20, include_dashboard=False,
-             log_to_driver=False, namespace="test-wire",
-             runtime_env={"env_vars": {"PYTHONPATH": str(Path(__file__).resolve().parents[2])}})
-    yield
-    ray.shutdown()
 
 
 def test_through_the_object_store_an_actor_gets_equal_tensors_and_loads_them(local_ray):
