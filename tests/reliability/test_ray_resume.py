@@ -6,20 +6,20 @@ rollout actors (real vLLM engines on the tiny toy policy), a learner actor and a
 
 Runs (the same config and seed; delta_hq lowered to 0.2 so that the tiny toy writes buffer entries
 and later iterations take the cache branch, SPEC 4):
-- straight: iterations 1..5 with no fault.
+- straight: iterations 1..4 with no fault.
 - interrupted: stopped cooperatively after the step-2 checkpoint (`should_stop`), then every actor
   of the job is killed (what the death of a job's driver does to its non-detached actors); a second
   `run_training(..., resume=True)` restores the learner actor from the checkpoint, pushes its
-  weights to two fresh rollout actors and runs iterations 3 to 5; during iteration 4's rollout
-  rollout actor 1 is SIGKILLed once busy (Ray restarts it, its shard is retried), and iteration 5
+  weights to two fresh rollout actors and runs iterations 3 and 4; during iteration 3's rollout
+  rollout actor 1 is SIGKILLed once busy (Ray restarts it, its shard is retried), and iteration 4
   runs on the restarted actor.
 Checked: the same reward means per iteration, and the checkpoint weights at step 2 and the final
 weights equal to the straight run's, tensor for tensor (so no sample of the retried shard was
 dropped or drawn differently); the training moved them (not a no-op update: max |change| from the
 SFT policy above 1e-4 at both steps); the buffer held entries at the stop, still holds them (same
 or better) at the end, and the resumed iterations read them (buffer hits); the metrics series is
-1..5 once each, one group per sample of every mini-batch, one policy version per iteration, and
-counts one actor retry, in iteration 4, and one restart from then on; the killed actor came back as
+1..4 once each, one group per sample of every mini-batch, one policy version per iteration, and
+counts one actor retry, in iteration 3, and one restart from then on; the killed actor came back as
 a new process that holds the current weights, the other kept its process. Placement: every run's
 rollout actors run in its one placement group (`services.ray_backend.JobPlacement`), the restarted
 actor in it too, and the group is removed when the run returns.
@@ -47,7 +47,7 @@ from tests.reliability.helpers import policy_weights
 from tests.services.test_ray_placement import state_of
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
-ITERATIONS, STOP_AFTER, KILL_IN = 5, 2, 4
+ITERATIONS, STOP_AFTER, KILL_IN = 4, 2, 3
 ACTORS = 2
 
 
@@ -125,20 +125,26 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     snapshot = store.hgetall(key)
 
     crashes: list[KillWhenBusy] = []
+    before: list[dict] = []  # each rollout actor's ready() right before the kill was armed
     identities: dict[int, list[dict]] = {}  # step -> each rollout actor's ready() after that iteration
     ended_at: dict[int, float] = {}  # step -> when its iteration ended (its weights pushed)
 
+    def ready_of_actors() -> list[dict]:
+        return [ray.get(ray.get_actor(f"{job.name}-rollout-{i}").ready.remote()) for i in range(ACTORS)]
+
     def look(step: int, metrics: dict) -> None:
         ended_at[step] = time.monotonic()
-        identities[step] = [ray.get(ray.get_actor(f"{job.name}-rollout-{i}").ready.remote()) for i in range(ACTORS)]
+        identities[step] = ready_of_actors()
         if step == KILL_IN:
             after_kill.append(groups_of(job.name))
 
     def arm_kill() -> bool:
         """`should_stop`, which the loop asks right before each iteration's rollout (after the last
-        one's checkpoint): before iteration KILL_IN's, it sets the thread on rollout actor 1."""
-        if KILL_IN - 1 in ended_at and not crashes:
-            crashes.append(KillWhenBusy(identities[KILL_IN - 1][1]["pid"]))
+        one's checkpoint): before the resumed run's first, iteration KILL_IN, it sets the thread on
+        rollout actor 1."""
+        if not crashes:
+            before.extend(ready_of_actors())
+            crashes.append(KillWhenBusy(before[1]["pid"]))
             crashes[0].start()
         return False
 
@@ -152,7 +158,8 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     crashes[0].join(timeout=10)
     killed_at = crashes[0].killed_at
     assert killed_at is not None and killed_at < ended_at[KILL_IN]  # in iteration KILL_IN (armed just before it)
-    before, last = identities[KILL_IN - 1], identities[ITERATIONS]
+    assert KILL_IN == STOP_AFTER + 1 and [a["version"] for a in before] == [STOP_AFTER] * ACTORS
+    last = identities[ITERATIONS]
     assert last[0]["pid"] == before[0]["pid"] and last[1]["pid"] != before[1]["pid"]  # only the killed one is new
     assert [a["version"] for a in last] == [ITERATIONS] * ACTORS  # the restarted actor holds the current weights
 
