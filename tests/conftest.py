@@ -7,9 +7,22 @@
   run `appendonly yes`, `appendfsync always`, so every acknowledged write survives a kill.
   Every server it started is stopped at teardown.
 Both skip, with the reason, only when no `redis-server` binary is on PATH.
+
+The Ray clusters, one each for the whole session (a cluster start and stop cost about 10 s of this
+2-core machine each; defined here, once, so that every directory shares them):
+- `ray_head` (session): `ray start --head --block` with token auth (a random RAY_AUTH_TOKEN), its
+  GCS on a free port (not 6379), every other Ray port free, in a short temp dir; fast metrics
+  reporting and no drain at shutdown (tests/services/clusters.py `head_env`). Training drivers it
+  runs use `FAKE_ITER_S` per iteration.
+- `local_ray` (module): a local Ray in this process (`address="local"`, 2 CPUs, no dashboard,
+  namespace `qsgrpo-tests`; its GCS takes a random free port, never Redis's 6379), workers
+  importing this checkout single-threaded; started by the first module that asks. After every
+  module, each actor it left under a name and each placement group it left is removed, and the
+  fixture waits until both CPUs are free again, so each module starts on an empty cluster.
 """
 from __future__ import annotations
 
+import secrets
 import shutil
 import signal
 import socket
@@ -167,3 +180,41 @@ def vlm_policy(toy_cache, tmp_path_factory):
         frames = [str(f) for f in write_frames(root / f"frames{i}", 4, seed=i)]
         samples.append(dataclasses.replace(sample, input=dataclasses.replace(sample.input, frames=frames)))
     return model_dir, samples
+
+
+@pytest.fixture(scope="session")
+def ray_head():
+    from services.local import free_port as free_ray_port, start_ray_head
+    from tests.services.clusters import RayHead, head_env
+
+    temp = Path(tempfile.mkdtemp(prefix="qsr", dir="/tmp"))  # short: Ray's socket paths are length-limited
+    token = secrets.token_hex(16)
+    log = temp / "ray-head.log"
+    child = start_ray_head(free_ray_port(), free_ray_port(), head_env(token), log, temp_dir=temp / "r", num_cpus=2)
+    try:
+        yield RayHead(child, token, log)
+    finally:
+        child.stop()
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def _local_ray_session():
+    import ray
+
+    from tests.services.clusters import LOCAL_RAY_CPUS, local_ray_env
+
+    started = time.perf_counter()
+    ray.init(address="local", num_cpus=LOCAL_RAY_CPUS, include_dashboard=False, log_to_driver=False,
+             namespace="qsgrpo-tests", runtime_env={"env_vars": local_ray_env()})
+    print(f"ray.init: {time.perf_counter() - started:.1f} s, GCS {ray.get_runtime_context().gcs_address}")
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def local_ray(_local_ray_session):
+    from tests.services.clusters import empty_local_ray
+
+    yield
+    empty_local_ray()

@@ -4,9 +4,8 @@
   tried, 5xx seen, faults survived ...). At teardown it is printed and, when the environment
   variable QSGRPO_RELIABILITY_OUT names a directory, written there as `<test name>.json`; that is
   how `python -m tests.reliability.report` collects the figures of docs/RELIABILITY.md.
-- `api_factory`, `ray_head`, `local_ray`: the Ray and live-service fixtures of
-  tests/services/conftest.py (a uvicorn API process on 127.0.0.1, a token-authenticated Ray head,
-  a new local Ray per test module), reused as they are.
+- `api_factory`: the live-service fixture of tests/services/conftest.py (a uvicorn API process on
+  127.0.0.1), reused as it is; `ray_head` and `local_ray` come from tests/conftest.py.
 """
 from __future__ import annotations
 
@@ -19,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from tests.reliability.helpers import OUT_ENV
-from tests.services.conftest import _local_ray_session, api_factory, local_ray, ray_head  # noqa: F401
+from tests.services.conftest import api_factory  # noqa: F401
 
 
 @pytest.fixture

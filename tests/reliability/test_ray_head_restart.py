@@ -27,7 +27,7 @@ import psutil
 import pytest
 
 from services.local import free_port, start_ray_head
-from tests.services.conftest import RayHead, head_env
+from tests.services.clusters import RayHead, head_env
 from tests.services.fake_training import expected_metrics
 
 pytestmark = pytest.mark.timeout(300)
