@@ -2,7 +2,6 @@
 without a copy (issue 6, weight push; the bandwidth itself is bench/bench_weight_push.py's)."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import ray
