@@ -33,14 +33,10 @@ from pathlib import Path
 
 import pytest
 
+from services.local import free_port
+
 REDIS_BINARY = shutil.which("redis-server")
 _SKIP_REASON = "no redis-server binary on PATH (apt-get install redis-server)"
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _ping(port: int) -> bool:
@@ -184,13 +180,13 @@ def vlm_policy(toy_cache, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def ray_head():
-    from services.local import free_port as free_ray_port, start_ray_head
+    from services.local import start_ray_head
     from tests.services.clusters import RayHead, head_env
 
     temp = Path(tempfile.mkdtemp(prefix="qsr", dir="/tmp"))  # short: Ray's socket paths are length-limited
     token = secrets.token_hex(16)
     log = temp / "ray-head.log"
-    child = start_ray_head(free_ray_port(), free_ray_port(), head_env(token), log, temp_dir=temp / "r", num_cpus=2)
+    child = start_ray_head(free_port(), free_port(), head_env(token), log, temp_dir=temp / "r", num_cpus=2)
     try:
         yield RayHead(child, token, log)
     finally:

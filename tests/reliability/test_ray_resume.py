@@ -47,7 +47,8 @@ from tests.reliability.helpers import policy_weights
 from tests.services.test_ray_placement import state_of
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
-ITERATIONS, STOP_AFTER, KILL_IN = 4, 2, 3
+ITERATIONS, STOP_AFTER = 4, 2
+KILL_IN = STOP_AFTER + 1  # the resumed run's first iteration, before which arm_kill arms
 ACTORS = 2
 
 
@@ -158,7 +159,7 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     crashes[0].join(timeout=10)
     killed_at = crashes[0].killed_at
     assert killed_at is not None and killed_at < ended_at[KILL_IN]  # in iteration KILL_IN (armed just before it)
-    assert KILL_IN == STOP_AFTER + 1 and [a["version"] for a in before] == [STOP_AFTER] * ACTORS
+    assert [a["version"] for a in before] == [STOP_AFTER] * ACTORS  # the fresh actors got the checkpoint's weights
     last = identities[ITERATIONS]
     assert last[0]["pid"] == before[0]["pid"] and last[1]["pid"] != before[1]["pid"]  # only the killed one is new
     assert [a["version"] for a in last] == [ITERATIONS] * ACTORS  # the restarted actor holds the current weights
