@@ -109,7 +109,8 @@ class Services:
     def jobs(self) -> JobService:
         if self._jobs is None:
             s = self.settings
-            self._jobs = JobService(JobRegistry.from_url(s.redis_url, s.redis_prefix), make_launcher(s))
+            self._jobs = JobService(JobRegistry.from_url(s.redis_url, s.redis_prefix), make_launcher(s),
+                                    queued_grace_s=s.queued_grace_s)
         return self._jobs
 
 

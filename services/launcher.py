@@ -14,13 +14,19 @@
   crashed before recording a result) is marked `failed` (or `cancelled` if a cancel was asked for),
   so a dead driver never leaves a job `running` forever. So is a `running` job whose submission
   the cluster has no record of (`UNKNOWN`: a restarted Ray head forgets its jobs, and the drivers
-  ran on it); a `queued` one is left alone, since its submission may still be on its way.
+  ran on it). A `queued` job in that state, or one with no submission recorded at all (the API
+  stopped between registering it and launching it), may have its submission on its way from
+  another API process, but not for longer than a launch takes: it is failed once its last launch
+  (the record's `updated_at`) is `queued_grace_s` old (QSGRPO_QUEUED_GRACE_S, longer than a Ray
+  submission's time limit), and only if nothing has written the record since it was judged. Before,
+  a driver that died with the API before recording its pid left its job queued for good.
 
 Launchers (the `Launcher` protocol): `RayJobLauncher` (default) submits through Ray job submission
 to the cluster's dashboard address; `SubprocessLauncher` runs the driver as a local process where
 no Ray cluster exists. A driver runs in a session of its own and outlives an API restart; the
 restarted API finds it by the pid the driver recorded (`driver_pid`), so a driver that died
-meanwhile fails its job (`UNKNOWN`) and one still running can be force-stopped. The driver's
+meanwhile fails its job (`UNKNOWN`) and one still running can be force-stopped. A driver that has
+not recorded its pid yet (still starting) it finds by its command line (`find_driver`). The driver's
 environment carries the registry URL, prefix, data root and training entry, never the API token.
 """
 from __future__ import annotations
@@ -204,6 +210,25 @@ def is_driver(pid: int) -> bool:
     return True
 
 
+def find_driver(submission_id: str) -> int | None:
+    """The pid of a live job driver started for `submission_id` on this machine (by any API
+    process), or None; always None without /proc. A zombie's command line is empty: not found."""
+    proc_root = Path("/proc")
+    if not proc_root.exists():
+        return None
+    wanted = submission_id.encode()
+    for entry in proc_root.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        if b"services.driver" in argv and any(a == b"--submission-id" and b == wanted for a, b in zip(argv, argv[1:])):
+            return int(entry.name)
+    return None
+
+
 class SubprocessLauncher:
     """The driver as a child process of this one (no Ray); logs go to `log_dir/<submission>.log`."""
 
@@ -236,9 +261,13 @@ class SubprocessLauncher:
 
     def status(self, submission_id: str, driver_pid: int | None = None) -> DriverStatus | None:
         proc = self._procs.get(submission_id)
-        if proc is None:  # not started by this process: an earlier API process's driver, if it recorded a pid
-            if driver_pid is None:
-                return None
+        if proc is None:  # not started by this process: another API process's driver
+            if driver_pid is None:  # not started yet (or never): found by its command line, or not at all
+                pid = find_driver(submission_id)
+                if pid is not None:
+                    return DriverStatus("PENDING", False, f"driver process {pid} is starting")
+                return DriverStatus(UNKNOWN, False, f"no driver process for submission {submission_id} runs on "
+                                                    "this machine, and this API process did not start one")
             if is_driver(driver_pid):
                 return DriverStatus("RUNNING", False)
             return DriverStatus(UNKNOWN, False, f"driver process {driver_pid}, started before this API process, "
@@ -263,9 +292,10 @@ def submission_id(record: JobRecord, attempt: int) -> str:
 class JobService:
     """The job lifecycle over a registry and a launcher; see the module docstring."""
 
-    def __init__(self, registry: JobRegistry, launcher: Launcher):
+    def __init__(self, registry: JobRegistry, launcher: Launcher, queued_grace_s: float = 120.0):
         self.registry = registry
         self.launcher = launcher
+        self.queued_grace_s = queued_grace_s
 
     def submit(self, config: JobConfig, job_id: str) -> JobRecord:
         """Register `config` (paths already confined) as job `job_id`, claiming its out_dir
@@ -296,20 +326,39 @@ class JobService:
         return self.registry.metrics(job_id)
 
     def refresh(self, record: JobRecord) -> JobRecord:
-        """Reconcile an active record with its driver: a finished driver cannot still be running."""
-        if record.state not in ACTIVE_STATES or record.submission_id is None:
+        """Reconcile an active record with its driver: a finished driver cannot still be running, and
+        a queued job whose launch is overdue with no driver to be found will never run (module docstring)."""
+        if record.state not in ACTIVE_STATES:
             return record
+        since_launch_s = time.time() - record.updated_at
+        overdue = record.state == "queued" and since_launch_s > self.queued_grace_s
+        if record.submission_id is None:
+            if not overdue:
+                return record
+            return self._end(record, f"never submitted: no launch was recorded in the {since_launch_s:.0f} s since "
+                                     "the job was queued (its API process stopped first?); resume it to try again",
+                             where={"updated_at": record.updated_at})
         status = self.launcher.status(record.submission_id, driver_pid=record.driver_pid)
-        lost = status is not None and status.state == UNKNOWN and record.state == "running"
-        if status is None or not (status.terminal or lost):
+        if status is None:
             return record
+        if status.terminal or (status.state == UNKNOWN and record.state == "running"):
+            return self._end(record, f"driver ended ({status.state}) without recording a result: {status.message}")
+        if status.state == UNKNOWN and overdue:  # before the grace, its submission may still be on its way
+            return self._end(record, f"driver never started ({status.state}, {since_launch_s:.0f} s after its "
+                                     f"launch): {status.message}; resume it to try again",
+                             where={"updated_at": record.updated_at})
+        return record
+
+    def _end(self, record: JobRecord, error: str, where: dict | None = None) -> JobRecord:
+        """`failed` with `error` (`cancelled` if a cancel was asked for), iff the record is still in its
+        state (and, with `where`, holds those values: nothing wrote it since it was judged)."""
         fields = {"finished_at": time.time()}
         if record.cancel_requested:
             target = "cancelled"
         else:
             target = "failed"
-            fields["error"] = f"driver ended ({status.state}) without recording a result: {status.message}"
-        self.registry.transition(record.id, [record.state], target, **fields)
+            fields["error"] = error
+        self.registry.transition(record.id, [record.state], target, where=where, **fields)
         return self.registry.get(record.id)
 
     def cancel(self, job_id: str, force: bool = False) -> JobRecord:

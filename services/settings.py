@@ -14,6 +14,7 @@ pydantic model over `os.environ` rather than pydantic-settings, which is not a p
 | QSGRPO_DATA_ROOT        | ./data                     | every path in a job config must resolve inside it    |
 | QSGRPO_RAY_ADDRESS      | http://127.0.0.1:8265      | Ray dashboard / job-submission address               |
 | QSGRPO_RAY_TIMEOUT_S    | 10                         | a Ray job-SDK call that takes longer gives up        |
+| QSGRPO_QUEUED_GRACE_S   | 120                        | a queued job with no driver to find fails after this |
 | QSGRPO_MAX_BODY_BYTES   | 65536                      | larger request bodies get 413 before parsing         |
 | QSGRPO_LAUNCHER         | ray                        | `ray` (job submission) or `subprocess` (no Ray)      |
 | QSGRPO_TRAINING_ENTRY   | qsgrpo.run:run_training    | `module:function` the job driver runs                |
@@ -28,7 +29,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal, Mapping
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
 ENV_PREFIX = "QSGRPO_"
 
@@ -47,6 +48,10 @@ class Settings(BaseModel):
     ray_address: str = Field("http://127.0.0.1:8265", description="Ray dashboard / job-submission address.")
     ray_timeout_s: float = Field(10.0, gt=0, le=600, allow_inf_nan=False,
                                  description="Time limit of one Ray job-SDK call (submit, stop, status).")
+    queued_grace_s: float = Field(
+        120.0, gt=0, le=86400, allow_inf_nan=False,
+        description="A queued job whose driver the launcher cannot find (or that was never submitted) is failed "
+                    "this long after its last launch; longer than ray_timeout_s, the most a submission takes.")
     max_body_bytes: int = Field(65536, ge=1024, le=16 * 2**20, description="Request-body limit (413 above).")
     launcher: Literal["ray", "subprocess"] = Field("ray", description="How a job's driver is started.")
     training_entry: str = Field(
@@ -73,6 +78,13 @@ class Settings(BaseModel):
             raise ValueError("not a Redis URL redis-py can parse (redis://, rediss:// or unix://); percent-encode "
                              "'/', '#', '@' and ':' in its password, or use a hex password") from None
         return value
+
+    @model_validator(mode="after")
+    def _grace_outlasts_a_submission(self) -> "Settings":
+        if self.queued_grace_s <= self.ray_timeout_s:
+            raise ValueError(f"queued_grace_s ({self.queued_grace_s:g}) must exceed ray_timeout_s "
+                             f"({self.ray_timeout_s:g}): a queued job's submission can take that long")
+        return self
 
     @field_validator("data_root")
     @classmethod

@@ -12,6 +12,10 @@ a new head is started on the same ports. Then:
   failed or cancelled jobs resume);
 - `POST /jobs/{id}/resume` runs it on the new head from its checkpoint to `succeeded`, with every
   step's metrics exactly once.
+A second job is still `queued` when the head is lost: its driver is held at its start (the gated
+entry of tests/services/gated_training.py, the gate closed after the first job started) and dies
+with the head. Before, it stayed queued for good, its submission being possibly still on its way;
+now the new head's "no record" fails it once its launch is QSGRPO_QUEUED_GRACE_S old.
 """
 from __future__ import annotations
 
@@ -26,12 +30,15 @@ from pathlib import Path
 import psutil
 import pytest
 
+from services.launcher import find_driver
 from services.local import free_port, start_ray_head
 from tests.services.clusters import RayHead, head_env
 from tests.services.fake_training import expected_metrics
 
 pytestmark = pytest.mark.timeout(300)
 ITERATIONS = 20  # the kill comes at step 2: 18 iterations of 0.3 s (FAKE_ITER_S) to spare
+GATED_ENTRY = "tests.services.gated_training:run_training"
+QUEUED_GRACE_S = 15.0  # above the default QSGRPO_RAY_TIMEOUT_S (10 s); a first submission takes over 1 s
 
 
 def kill_tree(pid: int) -> None:
@@ -50,14 +57,23 @@ def test_a_job_on_a_lost_ray_head_is_failed_then_resumes_on_the_new_one(api_fact
     temp = Path(tempfile.mkdtemp(prefix="qsh", dir="/tmp"))  # short: Ray's socket paths are length-limited
     token = secrets.token_hex(16)
     gcs_port, dashboard_port = free_port(), free_port()
-    first = start_ray_head(gcs_port, dashboard_port, head_env(token), temp / "head1.log", temp_dir=temp / "r1",
-                           num_cpus=2)
+    gate = temp / "gate"  # open for the first job's driver, closed for the second's (on this head only)
+    gate.touch()
+    first = start_ray_head(gcs_port, dashboard_port, {**head_env(token), "FAKE_START_GATE": str(gate)},
+                           temp / "head1.log", temp_dir=temp / "r1", num_cpus=2)
     second = None
     try:
-        api = api_factory(head=RayHead(first, token, temp / "head1.log"))
+        api = api_factory(GATED_ENTRY, head=RayHead(first, token, temp / "head1.log"),
+                          QSGRPO_QUEUED_GRACE_S=str(QUEUED_GRACE_S))
         with api.client() as client:
             job_id = client.post("/jobs", json={"name": "orphan", "iterations": ITERATIONS}).json()["id"]
             running = api.wait_for_state(client, job_id, {"running"})
+            gate.unlink()
+            waiting = client.post("/jobs", json={"name": "waiting", "iterations": 2}).json()
+            deadline = time.monotonic() + 60
+            while find_driver(waiting["submission_id"]) is None:  # held at the gate, the job still queued
+                assert time.monotonic() < deadline, "the second job's driver did not start"
+                time.sleep(0.1)
             out_dir = Path(running["config"]["out_dir"])
             deadline = time.monotonic() + 60
             while not (out_dir / "checkpoint.json").exists() or \
@@ -66,17 +82,23 @@ def test_a_job_on_a_lost_ray_head_is_failed_then_resumes_on_the_new_one(api_fact
                 time.sleep(0.1)
             driver_pid = client.get(f"/jobs/{job_id}").json()["driver_pid"]
             kill_tree(first.proc.pid)
-            if psutil.pid_exists(driver_pid):  # the driver may sit outside the head's process tree
-                kill_tree(driver_pid)
+            for pid in (driver_pid, find_driver(waiting["submission_id"])):
+                if pid is not None and psutil.pid_exists(pid):  # a driver may sit outside the head's process tree
+                    kill_tree(pid)
             checkpoint = json.loads((out_dir / "checkpoint.json").read_text())["step"]
             unreachable = client.get(f"/jobs/{job_id}").json()
             assert unreachable["state"] == "running"  # no head answers: the service cannot tell
+            assert client.get(f"/jobs/{waiting['id']}").json()["state"] == "queued"
 
             second = start_ray_head(gcs_port, dashboard_port, head_env(token), temp / "head2.log",
                                     temp_dir=temp / "r2", num_cpus=2)
             lost = client.get(f"/jobs/{job_id}").json()
             assert lost["state"] == "failed", lost
             assert f"no record of submission {lost['submission_id']}" in lost["error"]
+            never = api.wait_for_state(client, waiting["id"], {"failed", "running", "succeeded"},
+                                       timeout_s=QUEUED_GRACE_S + 30)
+            assert never["state"] == "failed" and never["error"].startswith("driver never started (UNKNOWN, "), never
+            assert f"no record of submission {waiting['submission_id']}" in never["error"]
             assert client.post(f"/jobs/{job_id}/resume").status_code == 200
             done = api.wait_for_state(client, job_id, {"succeeded", "failed"}, timeout_s=120)
             series = client.get(f"/jobs/{job_id}/metrics").json()["series"]

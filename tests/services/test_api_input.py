@@ -1,12 +1,13 @@
 """Bad input and missing credentials, through HTTP against a live API without Ray: every request
 here is refused before a job could start (the Ray address points where nothing listens), except
-in the last test, which runs jobs with the subprocess launcher."""
+in the last tests, which run jobs with the subprocess launcher."""
 from __future__ import annotations
 
 import json
 import os
 import signal
 import time
+from datetime import datetime
 
 import pytest
 
@@ -287,3 +288,54 @@ def test_subprocess_drivers_outlive_an_api_restart_and_are_still_tracked_by_thei
             except ProcessLookupError:
                 pass
     assert cancelled["step"] < 500 and resumed["attempts"] == 2
+
+
+def test_a_queued_job_whose_driver_died_with_the_api_is_failed_once_its_launch_is_overdue(api_factory, tmp_path):
+    """FINDINGS (fixed): with the subprocess launcher, a driver killed with the API (a host reboot)
+    before it recorded its pid left its job `queued` for good: the restarted API had no process
+    handle and no pid to judge it by. Here two drivers are held at their start (the gated entry);
+    the API is SIGKILLed, and so is one of the drivers. The restarted API fails that job once its
+    launch is QSGRPO_QUEUED_GRACE_S old, and leaves the other, whose driver it finds by its command
+    line, queued past that grace; once the gate opens, that one runs to the end, and the failed one
+    resumes."""
+    from services.launcher import find_driver
+
+    gate, grace_s = tmp_path / "gate", 3.0
+    local = api_factory(training_entry="tests.services.gated_training:run_training", ray=False,
+                        QSGRPO_LAUNCHER="subprocess", QSGRPO_RAY_TIMEOUT_S="1", QSGRPO_QUEUED_GRACE_S=str(grace_s),
+                        FAKE_START_GATE=str(gate))
+    pids: dict[str, int] = {}
+    try:
+        with local.client() as client:
+            lost, held = (client.post("/jobs", json={"name": n, "iterations": 2}).json()["id"] for n in ("lost", "held"))
+            sids = {j: client.get(f"/jobs/{j}").json()["submission_id"] for j in (lost, held)}
+        deadline = time.monotonic() + 30
+        while len(pids) < 2:
+            assert time.monotonic() < deadline, f"drivers not found: {pids}"
+            pids.update({j: pid for j in (lost, held) if (pid := find_driver(sids[j])) is not None})
+            time.sleep(0.1)
+        local.restart()  # SIGKILL uvicorn; the drivers, in sessions of their own, wait at the gate
+        os.kill(pids[lost], signal.SIGKILL)
+        with local.client() as client:
+            failed = local.wait_for_state(client, lost, {"failed", "running", "succeeded"}, timeout_s=30)
+            assert failed["state"] == "failed", failed
+            assert failed["error"].startswith("driver never started (UNKNOWN, "), failed["error"]
+            assert f"no driver process for submission {sids[lost]}" in failed["error"]
+            waiting = client.get(f"/jobs/{held}").json()
+            launched = datetime.fromisoformat(waiting["updated_at"]).timestamp()
+            time.sleep(max(0.0, launched + grace_s + 0.5 - time.time()))
+            waiting = client.get(f"/jobs/{held}").json()
+            assert (waiting["state"], waiting["error"]) == ("queued", None)  # overdue, but its driver is there
+            gate.touch()
+            done = local.wait_for_state(client, held, {"succeeded", "failed"}, timeout_s=60)
+            assert (done["state"], done["attempts"], done["driver_pid"]) == ("succeeded", 1, pids[held]), done
+            assert client.post(f"/jobs/{lost}/resume").status_code == 200
+            resumed = local.wait_for_state(client, lost, {"succeeded", "failed"}, timeout_s=60)
+        assert (resumed["state"], resumed["attempts"]) == ("succeeded", 2), resumed
+    finally:  # no driver outlives the test
+        gate.touch()
+        for pid in pids.values():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

@@ -2,6 +2,8 @@
 for the Ray cluster (a fake of a different component: here the driver never starts by itself)."""
 from __future__ import annotations
 
+import re
+import time
 import uuid
 
 import pytest
@@ -193,3 +195,56 @@ def test_a_submission_the_cluster_has_no_record_of_fails_a_running_job_but_not_a
     failed = service.get(running.id)
     assert (failed.state, failed.error) == ("failed", "driver ended (UNKNOWN) without recording a result: no record of it")
     assert service.resume(running.id).state == "queued"
+
+
+def test_a_queued_job_the_cluster_has_no_record_of_fails_once_its_launch_is_overdue(service):
+    """A submission in flight (another API process's) is unknown to the cluster only until its
+    launch returns; past QSGRPO_QUEUED_GRACE_S after the launch it never will be (a restarted head
+    forgot it, its driver died with the API). A queued job the cluster knows stays queued however long."""
+    from services.launcher import UNKNOWN
+
+    service.queued_grace_s = 0.3
+    lost, pending = _submit(service, "lost"), _submit(service, "pending")
+    service.launcher.status_of[lost.submission_id] = DriverStatus(UNKNOWN, False, "no record of it")
+    assert service.get(lost.id).state == "queued"  # within the grace
+    time.sleep(0.4)
+    failed = service.get(lost.id)
+    assert failed.state == "failed" and failed.finished_at is not None
+    assert re.fullmatch(r"driver never started \(UNKNOWN, 0 s after its launch\): no record of it; resume it to try "
+                        r"again", failed.error), failed.error
+    assert service.get(pending.id).state == "queued"  # PENDING: its driver is on its way
+    assert service.resume(lost.id).state == "queued"
+
+
+def test_a_job_registered_but_never_launched_fails_once_overdue(service):
+    """The API stopped between registering a job and recording its launch: no submission to ask about."""
+    service.queued_grace_s = 0.3
+    record = service.registry.create({"name": "orphan", "iterations": 1}, "orphan", 1, uuid.uuid4().hex[:12])
+    assert service.get(record.id).state == "queued"
+    time.sleep(0.4)
+    failed = service.get(record.id)
+    assert failed.state == "failed" and failed.error.startswith("never submitted: no launch was recorded in the 0 s")
+    assert service.launcher.submitted == []
+
+
+def test_a_launch_recorded_while_the_job_is_judged_keeps_it_queued(service):
+    """The failure is conditional on the record being as judged: another API process that launches
+    the job at that moment (its `updated_at` moves) wins, and the job stays queued."""
+    from services.launcher import UNKNOWN
+
+    service.queued_grace_s = 0.3
+    job = _submit(service, "relaunched")
+    time.sleep(0.4)
+    ask = service.launcher.status
+
+    def status_while_another_api_launches(submission_id, driver_pid=None):
+        service.registry.update(job.id, submission_id=submission_id)  # what JobService._launch writes first
+        service.launcher.status_of[submission_id] = DriverStatus(UNKNOWN, False, "not yet")
+        return ask(submission_id, driver_pid)
+
+    service.launcher.status = status_while_another_api_launches
+    assert service.get(job.id).state == "queued"
+    service.launcher.status = ask
+    assert service.get(job.id).state == "queued"  # that launch is recent
+    time.sleep(0.4)
+    assert service.get(job.id).state == "failed"  # overdue too, and nothing written since it was judged

@@ -37,6 +37,15 @@ def test_bad_values_are_refused(name, value):
     assert info.value.errors()[0]["loc"] == (name.removeprefix("QSGRPO_").lower(),)
 
 
+def test_the_queued_grace_must_outlast_a_ray_submission():
+    """A queued job unknown to the cluster may be a submission still on its way for up to
+    ray_timeout_s; a grace no longer than that would fail it."""
+    assert Settings.from_env({}).queued_grace_s == 120.0
+    with pytest.raises(ValidationError, match=r"queued_grace_s \(10\) must exceed ray_timeout_s \(10\)"):
+        Settings.from_env({"QSGRPO_QUEUED_GRACE_S": "10"})
+    assert Settings.from_env({"QSGRPO_QUEUED_GRACE_S": "3", "QSGRPO_RAY_TIMEOUT_S": "1"}).queued_grace_s == 3.0
+
+
 def test_nothing_is_read_at_import_or_app_creation():
     code = "import services.app as a, services.routes, services.driver; a.create_app(); print('ok')"
     env = {"QSGRPO_PORT": "not-a-port", "PATH": "/usr/bin"}
