@@ -15,9 +15,9 @@ the route can answer 422 naming the field. Rules:
   `out_dir`'s checkpoints and metrics, so it would have wiped that job's. For the same reason it
   may not be, or lie inside, a directory that holds a `config.json` (a job's or a CLI run's, or a
   model's), nor have a non-empty `checkpoints/` (`holding_run`), and the registry gives each
-  out_dir to one job only (`registry.OutDirTaken`, which also settles two submissions of one
-  out_dir at once): both are 422s naming `out_dir`. Not covered: an out_dir whose `checkpoints/`
-  is the out_dir of a job that has written nothing yet.
+  out_dir to one job only and refuses one inside or around another job's, written yet or not (a
+  job in `D` clears `D/checkpoints`, which may be another job's out_dir: `registry.OutDirTaken`,
+  which also settles two submissions at once): both are 422s naming `out_dir`.
 - `buffer.url` may not be chosen by the body: a job's Redis buffer uses the service's own Redis
   (the driver fills it in from its settings), so a body cannot make the service dial elsewhere.
 - `buffer.backend` left unset becomes `redis`: a service job's buffer lives in the service's Redis
@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from qsgrpo.config import BufferConfig, JobConfig
+from services.registry import OutDirTaken
 
 PATH_FIELDS: tuple[tuple[str, ...], ...] = (
     ("out_dir",), ("policy", "cache_dir"), ("policy", "model_path"), ("data", "hard_split"),
@@ -105,10 +106,14 @@ def holding_run(root: Path, out_dir: Path) -> Path | None:
     return None
 
 
-def out_dir_taken(value: str, owner: str) -> dict[str, Any]:
-    """The 422 error for an out_dir that job `owner` already writes (registry.OutDirTaken)."""
-    return _error(("out_dir",), f"out_dir is job {owner}'s (a new job clears its out_dir's checkpoints): resume "
-                                "that job or choose another out_dir", "out_dir_taken", value)
+def out_dir_taken(value: str, taken: OutDirTaken) -> dict[str, Any]:
+    """The 422 error for an out_dir that job `taken.owner` writes, or that holds or lies inside
+    that job's (registry.OutDirTaken)."""
+    whose = f"is job {taken.owner}'s" if taken.relation == "is" else \
+        f"{taken.relation} job {taken.owner}'s out_dir {taken.claimed}"
+    return _error(("out_dir",), f"out_dir {whose} (a new job clears its out_dir's checkpoints, and no job's out_dir "
+                                "may lie inside another's): resume that job or choose another out_dir",
+                  "out_dir_taken", value)
 
 
 def nonfinite_numbers(data: Any, loc: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], float]]:

@@ -10,8 +10,10 @@ Layout (`P` = the configured prefix, default `qsgrpo`):
 - `P:jobs`              sorted set of job ids scored by creation time (the listing order);
 - `P:out_dirs`          hash, field = a job's out_dir (absolute), value = the id of the job that
                         writes it: a new job's start clears its out_dir's checkpoints, so no two
-                        jobs may share one (`create` claims it in the same script that stores the
-                        job, so of two submissions at once only one gets it).
+                        jobs may share one, nor may one lie inside another's (a job in `D` would
+                        clear `D/checkpoints`, another job's out_dir or not; `create` claims it in
+                        the same script that stores the job, so of two submissions at once only one
+                        gets it).
 
 State changes go through `transition`: one Lua script that applies the change only if the job is
 in one of the expected states (compare-and-set), so an API cancel and a driver start cannot both
@@ -124,12 +126,20 @@ def new_job_id() -> str:
 
 # KEYS[1] = job hash, KEYS[2] = job index, KEYS[3] = out_dir claims; ARGV = job id, creation time,
 # out_dir ("" for none), then field/value pairs. Returns "" once stored (also when this job already
-# holds the claim: a retry), else the id of the job that holds the out_dir.
+# holds the claim: a retry), else {the id of the job whose claim is in the way, its out_dir}: the
+# same directory, one inside the new out_dir, or one the new out_dir lies inside.
 _CREATE_LUA = """
 if ARGV[3] ~= '' then
-  local owner = redis.call('HGET', KEYS[3], ARGV[3])
-  if owner and owner ~= ARGV[1] then return owner end
-  redis.call('HSET', KEYS[3], ARGV[3], ARGV[1])
+  local new = ARGV[3]
+  local claims = redis.call('HGETALL', KEYS[3])
+  for i = 1, #claims, 2 do
+    local dir, owner = claims[i], claims[i + 1]
+    if owner ~= ARGV[1] and (dir == new or string.sub(dir, 1, #new + 1) == new .. '/'
+                             or string.sub(new, 1, #dir + 1) == dir .. '/') then
+      return {owner, dir}
+    end
+  end
+  redis.call('HSET', KEYS[3], new, ARGV[1])
 end
 for i = 4, #ARGV, 2 do
   redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1])
@@ -140,14 +150,24 @@ return ''
 
 
 class OutDirTaken(ValueError):
-    """Another job already writes this out_dir."""
+    """Another job already writes this out_dir (`claimed` == `out_dir`), one inside it, or one it
+    lies inside (`claimed`: that job's out_dir)."""
 
-    def __init__(self, out_dir: str, owner: str):
-        super().__init__(out_dir, owner)
-        self.out_dir, self.owner = out_dir, owner
+    def __init__(self, out_dir: str, owner: str, claimed: str | None = None):
+        super().__init__(out_dir, owner, claimed)
+        self.out_dir, self.owner, self.claimed = out_dir, owner, claimed or out_dir
+
+    @property
+    def relation(self) -> str:
+        """How the out_dir meets `owner`'s: "is", "holds" or "lies inside"."""
+        if self.claimed == self.out_dir:
+            return "is"
+        return "lies inside" if self.out_dir.startswith(self.claimed.rstrip("/") + "/") else "holds"
 
     def __str__(self) -> str:
-        return f"out_dir {self.out_dir} is job {self.owner}'s"
+        if self.relation == "is":
+            return f"out_dir {self.out_dir} is job {self.owner}'s"
+        return f"out_dir {self.out_dir} {self.relation} job {self.owner}'s out_dir {self.claimed}"
 
 
 class JobRegistry:
@@ -187,15 +207,17 @@ class JobRegistry:
     def create(self, config: dict[str, Any], name: str, iterations: int, job_id: str | None = None,
                out_dir: str | None = None) -> JobRecord:
         """Store a new queued job and index it; returns the record. With `out_dir`, the job also
-        claims it, atomically: OutDirTaken (and nothing stored) if another job holds it."""
+        claims it, atomically: OutDirTaken (and nothing stored) if another job holds it, a directory
+        inside it or one it lies inside."""
         now = time.time()
         record = JobRecord(id=job_id or new_job_id(), name=name, state="queued", config=config,
                            iterations=iterations, created_at=now, updated_at=now)
         pairs = [item for field in _encode(record.model_dump()).items() for item in field]
         keys = [self._job_key(record.id), f"{self._prefix}:jobs", f"{self._prefix}:out_dirs"]
-        owner = _text(self._call(lambda: self._create_script(keys=keys, args=[record.id, now, out_dir or "", *pairs])))
-        if owner:
-            raise OutDirTaken(out_dir, owner)
+        taken = self._call(lambda: self._create_script(keys=keys, args=[record.id, now, out_dir or "", *pairs]))
+        if taken:
+            owner, claimed = (_text(v) for v in taken)
+            raise OutDirTaken(out_dir, owner, claimed)
         return record
 
     def get(self, job_id: str) -> JobRecord:

@@ -86,7 +86,7 @@ def create_job(config: JobConfig, settings: SettingsDep, jobs: JobsDep) -> JobCr
     try:
         record = jobs.submit(confined, job_id)
     except OutDirTaken as taken:
-        raise RequestValidationError([out_dir_taken(config.out_dir, taken.owner)]) from None
+        raise RequestValidationError([out_dir_taken(config.out_dir, taken)]) from None
     return JobCreated(id=record.id, state=record.state, submission_id=record.submission_id)
 
 

@@ -107,8 +107,8 @@ def test_paths_outside_the_data_root_are_422(live, tmp_path):
 
 def test_an_out_dir_is_one_jobs_only(api_factory):
     """A new job clears its out_dir's checkpoints, so a second job naming the first's out_dir (by any
-    spelling) is a 422 naming out_dir, even when the first never started (here its launch fails:
-    no Ray), and creates nothing."""
+    spelling), or a directory around another job's, is a 422 naming out_dir, even when the first
+    never started (here its launch fails: no Ray), and creates nothing."""
     api = api_factory(ray=False)
     with api.client() as client:
         first = client.post("/jobs", json={"out_dir": "runs/shared"})
@@ -120,6 +120,13 @@ def test_an_out_dir_is_one_jobs_only(api_factory):
             assert job["id"] in errors[0]["msg"]
         assert [j["id"] for j in client.get("/jobs").json()["jobs"]] == [job["id"]]
         assert client.post("/jobs", json={"out_dir": "runs/other"}).status_code == 503  # another dir is free
+        # A job in runs/nest would clear runs/nest/checkpoints: another job's out_dir, empty as yet.
+        assert client.post("/jobs", json={"out_dir": "runs/nest/checkpoints"}).status_code == 503
+        inner = client.get("/jobs").json()["jobs"][0]["id"]
+        errors = _errors(client.post("/jobs", json={"out_dir": "runs/nest"}))
+        assert [(tuple(e["loc"]), e["type"]) for e in errors] == [(("body", "out_dir"), "out_dir_taken")]
+        assert f"holds job {inner}'s out_dir {api.data_root / 'runs' / 'nest' / 'checkpoints'}" in errors[0]["msg"]
+        assert len(client.get("/jobs").json()["jobs"]) == 3
 
 
 def test_oversized_bodies_are_413_before_parsing(live):

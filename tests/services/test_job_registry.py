@@ -137,6 +137,28 @@ def test_retries_are_bounded_when_redis_stays_down(redis_launcher):
     assert time.monotonic() - started < 5
 
 
+def test_no_claimed_out_dir_lies_inside_another(registry):
+    """A job in D clears D/checkpoints at its start, which may be another job's out_dir that has
+    nothing in it yet (the API's check of the directory sees it empty), so the claim refuses an
+    out_dir inside or around another job's, and only at a path boundary."""
+    registry.create({}, "a", 1, "aaaaaaaaaaaa", out_dir="/data/runs/x/checkpoints")
+    with pytest.raises(OutDirTaken) as around:
+        registry.create({}, "b", 1, "bbbbbbbbbbbb", out_dir="/data/runs/x")
+    assert (around.value.owner, around.value.claimed, around.value.relation) == \
+        ("aaaaaaaaaaaa", "/data/runs/x/checkpoints", "holds")
+    assert str(around.value) == "out_dir /data/runs/x holds job aaaaaaaaaaaa's out_dir /data/runs/x/checkpoints"
+    registry.create({}, "c", 1, "cccccccccccc", out_dir="/data/runs/y")
+    with pytest.raises(OutDirTaken) as inside:
+        registry.create({}, "d", 1, "dddddddddddd", out_dir="/data/runs/y/checkpoints")
+    assert (inside.value.owner, inside.value.relation) == ("cccccccccccc", "lies inside")
+    with pytest.raises(OutDirTaken):
+        registry.create({}, "e", 1, "eeeeeeeeeeee", out_dir="/data/runs")
+    for i, sibling in enumerate(("/data/runs/xy", "/data/runs/y2", "/data/runs/x-checkpoints")):  # not parents
+        registry.create({}, sibling, 1, f"sibling{i:05d}", out_dir=sibling)
+    assert sorted(r.name for r in registry.list()) == ["/data/runs/x-checkpoints", "/data/runs/xy", "/data/runs/y2",
+                                                       "a", "c"]
+
+
 def test_an_out_dir_is_claimed_by_one_job_only_even_when_submitted_at_once(registry):
     """A new job clears its out_dir's checkpoints, so the registry gives each out_dir to one job:
     the claim and the record are one script, so a refused job leaves nothing behind, a retry of
