@@ -309,8 +309,9 @@ class JobService:
         self.registry.update(record.id, submission_id=sid, attempts=attempt, resume=resume)
         try:
             self.launcher.submit(record.id, sid, resume=resume, name=record.name)
-        except LaunchError as exc:
-            self.registry.transition(record.id, ["queued"], "failed", error=str(exc), finished_at=time.time())
+        except LaunchError as exc:  # fails this attempt only (not one a cancel and resume put there meanwhile)
+            self.registry.transition(record.id, ["queued"], "failed", where={"submission_id": sid}, error=str(exc),
+                                     finished_at=time.time())
             raise
         return self.registry.get(record.id)
 
@@ -342,16 +343,19 @@ class JobService:
         if status is None:
             return record
         if status.terminal or (status.state == UNKNOWN and record.state == "running"):
-            return self._end(record, f"driver ended ({status.state}) without recording a result: {status.message}")
+            # Only while that submission is the job's: a copy read before a resume (a listing asks about
+            # one job after another) would otherwise fail the new attempt with the old one's end.
+            return self._end(record, f"driver ended ({status.state}) without recording a result: {status.message}",
+                             where={"submission_id": record.submission_id})
         if status.state == UNKNOWN and overdue:  # before the grace, its submission may still be on its way
             return self._end(record, f"driver never started ({status.state}, {since_launch_s:.0f} s after its "
                                      f"launch): {status.message}; resume it to try again",
                              where={"updated_at": record.updated_at})
         return record
 
-    def _end(self, record: JobRecord, error: str, where: dict | None = None) -> JobRecord:
+    def _end(self, record: JobRecord, error: str, where: dict) -> JobRecord:
         """`failed` with `error` (`cancelled` if a cancel was asked for), iff the record is still in its
-        state (and, with `where`, holds those values: nothing wrote it since it was judged)."""
+        state and holds the values of `where` (it is still the attempt that was judged)."""
         fields = {"finished_at": time.time()}
         if record.cancel_requested:
             target = "cancelled"

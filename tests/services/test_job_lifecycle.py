@@ -248,3 +248,41 @@ def test_a_launch_recorded_while_the_job_is_judged_keeps_it_queued(service):
     assert service.get(job.id).state == "queued"  # that launch is recent
     time.sleep(0.4)
     assert service.get(job.id).state == "failed"  # overdue too, and nothing written since it was judged
+
+
+def test_a_copy_read_before_a_resume_does_not_fail_the_new_attempt(service):
+    """GET /jobs reads a page once, then asks about each job in turn. A job failed and resumed (its
+    new driver even started) while the listing worked through the jobs before it was failed again by
+    the page's old copy, with the old attempt's end; the end now applies to its own submission only."""
+    job = _submit(service, "relisted")
+    service.registry.transition(job.id, ["queued"], "running", driver_pid=111)
+    service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "driver exit code 1")
+    page_copy = service.registry.get(job.id)  # the listing's read
+    assert service.get(job.id).state == "failed"  # another request reconciles it
+    resumed = service.resume(job.id)
+    assert service.registry.transition(job.id, ["queued"], "running", where={"submission_id": resumed.submission_id},
+                                       driver_pid=222)  # what attempt 2's driver does
+    after = service.refresh(page_copy)
+    assert (after.state, after.submission_id, after.driver_pid, after.error) == \
+        ("running", resumed.submission_id, 222, None)
+
+
+def test_a_launch_failure_fails_only_its_own_attempt(service):
+    """A submission that fails after a cancel and a resume put a newer attempt in the job's place
+    leaves that attempt queued."""
+    job = _submit(service, "slow-launch")
+    service.cancel(job.id)
+
+    def submit_that_fails_once_the_job_moved_on(job_id, submission_id, *, resume, name):
+        if submission_id.endswith("-2"):  # attempt 2's own launch fails while attempt 3 takes its place
+            service.launcher.submit = ScriptedLauncher.submit.__get__(service.launcher)
+            service.cancel(job_id)
+            service.resume(job_id)
+            raise LaunchError("timed out")
+        ScriptedLauncher.submit(service.launcher, job_id, submission_id, resume=resume, name=name)
+
+    service.launcher.submit = submit_that_fails_once_the_job_moved_on
+    with pytest.raises(LaunchError):
+        service.resume(job.id)
+    now = service.registry.get(job.id)
+    assert (now.state, now.submission_id, now.error) == ("queued", f"qsgrpo-slow-launch-{job.id}-3", None)
