@@ -13,7 +13,9 @@ Layout (`P` = the configured prefix, default `qsgrpo`):
                         jobs may share one, nor may one lie inside another's (a job in `D` would
                         clear `D/checkpoints`, another job's out_dir or not; `create` claims it in
                         the same script that stores the job, so of two submissions at once only one
-                        gets it).
+                        gets it);
+- `P:out_dirs:index`    sorted set of the claimed out_dirs (all score 0), for the lexical range
+                        that finds one inside a new out_dir without reading every claim.
 
 State changes go through `transition`: one Lua script that applies the change only if the job is
 in one of the expected states (compare-and-set), so an API cancel and a driver start cannot both
@@ -124,22 +126,39 @@ def jsonable(value: Any) -> Any:
 def new_job_id() -> str:
     return uuid.uuid4().hex[:12]
 
-# KEYS[1] = job hash, KEYS[2] = job index, KEYS[3] = out_dir claims; ARGV = job id, creation time,
-# out_dir ("" for none), then field/value pairs. Returns "" once stored (also when this job already
-# holds the claim: a retry), else {the id of the job whose claim is in the way, its out_dir}: the
-# same directory, one inside the new out_dir, or one the new out_dir lies inside.
+# KEYS[1] = job hash, KEYS[2] = job index, KEYS[3] = out_dir claims, KEYS[4] = their lexical index;
+# ARGV = job id, creation time, out_dir ("" for none; absolute, resolved), then field/value pairs.
+# Returns "" once stored (also when this job already holds the claim: a retry), else {the id of the
+# job whose claim is in the way, its out_dir}: the same directory or one the new out_dir lies inside
+# (one lookup per parent), or one inside it (a range of the index: every member between "D/" and
+# "D0" starts with "D/", '0' being the byte after '/'). A member whose claim was freed with HDEL is
+# dropped from the index when met; an index missing beside claims (made before it) is rebuilt.
 _CREATE_LUA = """
 if ARGV[3] ~= '' then
   local new = ARGV[3]
-  local claims = redis.call('HGETALL', KEYS[3])
-  for i = 1, #claims, 2 do
-    local dir, owner = claims[i], claims[i + 1]
-    if owner ~= ARGV[1] and (dir == new or string.sub(dir, 1, #new + 1) == new .. '/'
-                             or string.sub(new, 1, #dir + 1) == dir .. '/') then
-      return {owner, dir}
+  if redis.call('EXISTS', KEYS[4]) == 0 then
+    for _, dir in ipairs(redis.call('HKEYS', KEYS[3])) do redis.call('ZADD', KEYS[4], 0, dir) end
+  end
+  local path = new
+  while path ~= '' do
+    local owner = redis.call('HGET', KEYS[3], path)
+    if owner and owner ~= ARGV[1] then return {owner, path} end
+    path = string.match(path, '^(.*)/[^/]*$') or ''
+  end
+  local low = '[' .. new .. '/'
+  while true do
+    local found = redis.call('ZRANGEBYLEX', KEYS[4], low, '(' .. new .. '0', 'LIMIT', 0, 1)
+    if #found == 0 then break end
+    local owner = redis.call('HGET', KEYS[3], found[1])
+    if not owner then
+      redis.call('ZREM', KEYS[4], found[1])
+    elseif owner ~= ARGV[1] then
+      return {owner, found[1]}
     end
+    low = '(' .. found[1]
   end
   redis.call('HSET', KEYS[3], new, ARGV[1])
+  redis.call('ZADD', KEYS[4], 0, new)
 end
 for i = 4, #ARGV, 2 do
   redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1])
@@ -213,7 +232,8 @@ class JobRegistry:
         record = JobRecord(id=job_id or new_job_id(), name=name, state="queued", config=config,
                            iterations=iterations, created_at=now, updated_at=now)
         pairs = [item for field in _encode(record.model_dump()).items() for item in field]
-        keys = [self._job_key(record.id), f"{self._prefix}:jobs", f"{self._prefix}:out_dirs"]
+        keys = [self._job_key(record.id), f"{self._prefix}:jobs", f"{self._prefix}:out_dirs",
+                f"{self._prefix}:out_dirs:index"]
         taken = self._call(lambda: self._create_script(keys=keys, args=[record.id, now, out_dir or "", *pairs]))
         if taken:
             owner, claimed = (_text(v) for v in taken)

@@ -159,6 +159,29 @@ def test_no_claimed_out_dir_lies_inside_another(registry):
                                                        "a", "c"]
 
 
+def test_a_claim_freed_with_hdel_no_longer_blocks_and_a_lost_index_is_rebuilt(registry, redis_server):
+    """deploy/README: `redis-cli HDEL qsgrpo:out_dirs <dir>` frees a claim; the lexical index beside
+    the claims (`P:out_dirs:index`, which finds a claimed directory inside a new out_dir) drops such
+    a member when it meets it, and is rebuilt from the claims where it is missing."""
+    prefix = registry._prefix
+    client = redis.Redis.from_url(redis_server)
+    registry.create({}, "a", 1, "aaaaaaaaaaaa", out_dir="/data/runs/p/q")
+    registry.create({}, "b", 1, "bbbbbbbbbbbb", out_dir="/data/other/r")
+    client.delete(f"{prefix}:out_dirs:index")  # e.g. claims made before the index existed
+    with pytest.raises(OutDirTaken) as holds:
+        registry.create({}, "c", 1, "cccccccccccc", out_dir="/data/runs/p")
+    assert holds.value.owner == "aaaaaaaaaaaa"
+    assert client.zrange(f"{prefix}:out_dirs:index", 0, -1) == [b"/data/other/r", b"/data/runs/p/q"]
+    client.hdel(f"{prefix}:out_dirs", "/data/runs/p/q")
+    registry.create({}, "c", 1, "cccccccccccc", out_dir="/data/runs/p")  # around a freed claim
+    assert client.zrange(f"{prefix}:out_dirs:index", 0, -1) == [b"/data/other/r", b"/data/runs/p"]
+    client.hdel(f"{prefix}:out_dirs", "/data/runs/p")
+    registry.create({}, "d", 1, "dddddddddddd", out_dir="/data/runs/p/q/s")  # inside a freed claim
+    with pytest.raises(OutDirTaken) as inside:
+        registry.create({}, "e", 1, "eeeeeeeeeeee", out_dir="/data/other/r/t")
+    assert (inside.value.owner, inside.value.relation) == ("bbbbbbbbbbbb", "lies inside")
+
+
 def test_an_out_dir_is_claimed_by_one_job_only_even_when_submitted_at_once(registry):
     """A new job clears its out_dir's checkpoints, so the registry gives each out_dir to one job:
     the claim and the record are one script, so a refused job leaves nothing behind, a retry of
