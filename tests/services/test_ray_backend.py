@@ -22,6 +22,7 @@ the test process).
 from __future__ import annotations
 
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -320,6 +321,38 @@ def test_dead_actors_are_restarted_and_their_shards_retried_and_drawn_the_same(r
     assert [g[1] for g in draws[0]] == ["cache", "no_cache", "no_cache"] * 2
     assert draws[0] == draws[1] == draws[2]
     assert len({m[1] for g in draws[0] for m in g[4]}) > 1  # the texts differ: sampled, not greedy
+
+
+def test_an_actor_restarted_while_idle_samples_with_the_pushed_weights(rollouts, samples, tokenizer, job):
+    """Only a call that failed made the backend resend the weights: an actor that died after its
+    weight load returned (during the checkpoint, say) came back from Ray's restart with the base
+    weights, and the next rollout failed the job with StaleVersionError, restarts unused. Each
+    rollout call now carries the reference to its version's weights; here the restarted actor draws
+    exactly what it drew before it died."""
+    def draw():
+        rollouts.buffer.clear()
+        for s in (samples[0], samples[3]):
+            assert rollouts.buffer.offer(teacher_entry(s, tokenizer, job))
+        return rollouts.rollout(samples, 2)
+
+    before, _ = draw()
+    pid = rollouts.pids()[1]
+    os.kill(pid, signal.SIGKILL)  # idle: no call of the backend's sees it die
+    deadline = time.monotonic() + 120
+    while True:
+        try:
+            info = ray.get(rollouts.actors[1].ready.options(max_task_retries=-1).remote(), timeout=60)
+        except ray.exceptions.RayActorError:
+            info = None
+        if info is not None and info["pid"] != pid:
+            break
+        assert time.monotonic() < deadline, "Ray did not restart the actor"
+        time.sleep(0.2)
+    assert info["version"] == 0 and rollouts.versions() == [2, 0]  # back with the base weights
+    after, stats = draw()
+    assert stats["actor_retries"] == 0 and rollouts.versions() == [2, 2]
+    assert all(m.version == 2 for g in after for m in g.members)
+    assert signature(after) == signature(before)
 
 
 def test_the_loop_runs_unchanged_over_ray_actors(rollouts, local_ray, job, policy_dir, tokenizer, samples):
