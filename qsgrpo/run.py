@@ -324,13 +324,37 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
     finally:
-        release_backend(p.rollouts)
+        release_backend(job, getattr(p.rollouts, "placement", None))
 
 
-def release_backend(rollouts) -> None:
+def release_backend(job: JobConfig, placement=None, timeout_s: float = 30.0) -> None:
     """A Ray job's actors and their placement group go when its run ends (else when its driver
-    exits); a driver that runs another job next (tests, a notebook) gets the resources back."""
-    placement = getattr(rollouts, "placement", None)
+    exits), so that a driver that runs another job next (tests, a notebook, a resume in the same
+    process) gets the resources and the actor names back: every actor the job names (its learner
+    ranks, rollout actors and memory buffer's actor), placed in the group or not (the buffer's actor
+    and an actor that declares no resources are not: removing the group left them, and the next
+    run of the job failed on the taken name), then the group. Parts never made or gone are skipped."""
+    if job.ray.backend != "ray":
+        return
+    import ray
+
+    from services.ray_backend import buffer_options, rollout_options
+    from services.ray_learner import learner_options
+
+    names = [learner_options(job, job.name, rank)["name"] for rank in range(job.ray.learner_workers)]
+    names += [rollout_options(job, job.name, i)["name"] for i in range(job.ray.rollout_actors)]
+    names.append(buffer_options(job.name)["name"])
+    deadline = time.monotonic() + timeout_s
+    while names:  # a kill is asynchronous: the names are free once they no longer look up
+        for name in list(names):
+            try:
+                ray.kill(ray.get_actor(name))
+            except ValueError:  # not registered: never made, or gone
+                names.remove(name)
+        if names and time.monotonic() > deadline:
+            log.warning("actors still registered %.0f s after their kill: %s", timeout_s, names)
+            break
+        time.sleep(0.05 if names else 0)
     if placement is not None:
         placement.remove()
 
@@ -391,7 +415,7 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer, processor=
     starts while the rollout actors do (measured for the tiny policy with two rollout actors on two
     cores: 30 s from submission to all ready, against 41 s one after the other). Both go into the
     job's placement group, reserved before either is submitted (`services.ray_backend.JobPlacement`);
-    `release_backend` removes it when the run ends."""
+    `release_backend` removes them when the run ends, or here if either fails to start."""
     if job.ray.backend == "ray":
         from services.ray_backend import JobPlacement, RayRollouts, ensure_ray
         from services.ray_learner import RayLearner
@@ -404,7 +428,7 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer, processor=
             rollouts = RayRollouts(job, str(model_dir), placement=placement)
             learner.ready()
         except BaseException:
-            placement.remove()
+            release_backend(job, placement)
             raise
         return rollouts, learner
     from actor.worker import RolloutWorker

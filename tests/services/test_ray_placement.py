@@ -82,6 +82,36 @@ def test_a_job_that_does_not_fit_fails_naming_its_bundles_and_starts_no_actor(lo
     assert free_cpus(2.0) == 2.0
 
 
+def test_a_finished_jobs_actors_outside_its_group_go_too_and_their_names_are_free(local_ray):
+    """Removing the group killed only the actors in it: the memory buffer's actor (no bundle) and a
+    rollout actor that declares no resources outlived the run, so the job's next run in this process
+    (a resume from a notebook) failed on the taken buffer name. Stand-ins under the job's names (no
+    engine starts here): `release_backend` kills every actor the job names, then the group."""
+    from qsgrpo.run import release_backend
+    from services.ray_backend import BufferActor, buffer_options, rollout_options
+
+    @ray.remote(num_cpus=0)
+    class StandIn:
+        def ready(self) -> bool:
+            return True
+
+    spec = job("leftover", rollout_actors=2, cpus_per_actor=0, learner_cpus=0.5)
+    placement = JobPlacement(spec, "leftover")
+    placement.wait()
+    buffer = BufferActor.options(**buffer_options("leftover")).remote("leftover", 0.5)
+    bare = StandIn.options(name=rollout_options(spec, "leftover", 1)["name"]).remote()
+    placed = StandIn.options(name="leftover-learner", **placement.options(0)).remote()
+    assert ray.get([buffer.get_many.remote([]), bare.ready.remote(), placed.ready.remote()]) == [{}, True, True]
+    release_backend(spec, placement)
+    for name in ("leftover-buffer", "leftover-rollout-1", "leftover-learner"):
+        with pytest.raises(ValueError):
+            ray.get_actor(name)
+    assert state_of("leftover-placement") == ["REMOVED"]
+    again = BufferActor.options(**buffer_options("leftover")).remote("leftover", 0.5)  # the next run's
+    assert ray.get(again.get_many.remote([])) == {}
+    ray.kill(again)
+
+
 def test_a_second_job_waits_for_all_its_resources_not_for_part_of_them(local_ray):
     """A holds 1.5 of the 2 CPUs. B asks for 1 CPU in two bundles of 0.5: one would fit, but B gets
     none of it (without the group B's learner would have started and held the free 0.5 while its
