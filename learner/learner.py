@@ -331,11 +331,15 @@ class Learner:
     def load_state(self, state: dict) -> None:
         """Restore what `state()` saved into this learner (same model architecture and settings, but
         for `total_steps`: the saved step count continues on this learner's schedule, so a run
-        extended to more iterations keeps decaying to its new end instead of sitting at lr 0)."""
+        extended to more iterations keeps decaying to its new end instead of sitting at lr 0). The
+        warm-up keeps the saved run's length: recomputed from the longer total, a run already past
+        its warm-up would go back into it (10 -> 1000 iterations at step 5: lr x0.2)."""
         self._load_tensor_state(state["model"], state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])  # also overwrites the LRSchedule's fields
+        saved = self.scheduler.lr_lambdas[0]
         s = self.settings
         schedule = LRSchedule(s.warmup_ratio, s.total_steps, s.schedule)
+        schedule.warmup = saved.warmup
         self.scheduler.lr_lambdas = [schedule]
         for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
             group["lr"] = base * schedule(self.scheduler.last_epoch)

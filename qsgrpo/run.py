@@ -218,8 +218,8 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
     return result
 
 
-# What a resume may change: how many iterations the run has in all (the learning-rate schedule then
-# runs to the new end, `Learner.load_state`), whether and on what it evaluates, and where its
+# What a resume may change: how many iterations the run has in all, upwards only (the learning-rate
+# schedule then runs to the new end, `Learner.load_state`), whether and on what it evaluates, and where its
 # processes, learner (a checkpoint holds CPU tensors whatever the device) and buffer live.
 # Everything else would train differently after the resume than before.
 RESUMABLE_CHANGES = ("iterations", "evaluate", "eval_samples", "buffer.url", "ray.", "optim.device")
@@ -267,10 +267,15 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     changed = sorted(k for k in old.keys() | new.keys()
                      if old.get(k) != new.get(k) and not any(k == a or (a.endswith(".") and k.startswith(a))
                                                              for a in RESUMABLE_CHANGES))
+    # Fewer iterations would cut the schedule short under the run (and a checkpoint past the new end
+    # would "succeed" beyond it): only raised. A `qsgrpo train --resume` that forgets the first run's
+    # `--set iterations=N` gets the default instead, and is refused here rather than run shorter.
+    if job.iterations < before.iterations:
+        changed = sorted({*changed, "iterations"})
     if changed:
         raise ValueError("cannot resume with a changed config: " + ", ".join(
-            f"{k} was {old.get(k)!r}, now {new.get(k)!r}" for k in changed) + f" ({saved_config}; start a new run "
-            "in another out_dir to change them)")
+            f"{k} was {old.get(k)!r}, now {new.get(k)!r}" for k in changed) + f" ({saved_config}; a resume may "
+            "raise iterations, not lower them; start a new run in another out_dir to change the rest)")
 
 
 def _flat(tree: dict, prefix: str = "") -> dict:

@@ -284,6 +284,20 @@ def test_a_run_extended_on_resume_continues_on_the_longer_schedule():
     assert longer.optimizer.param_groups[0]["lr"] == pytest.approx(2e-3 * 0.5 * (1 + math.cos(math.pi * 3 / 4)))
 
 
+def test_a_run_extended_on_resume_does_not_warm_up_again():
+    """The warm-up is `warmup_ratio` of the first run's total; raising the total on resume recomputed
+    it, so a run past its warm-up went back into it (here 1 of 4 warm-up steps, lr x0.25)."""
+    short = make_learner(lr=2e-3, warmup_ratio=0.25, total_steps=4, schedule="constant")
+    for k in range(2):
+        run_iteration(short, groups_of(k))
+    assert short.optimizer.param_groups[0]["lr"] == pytest.approx(2e-3)  # past its 1 warm-up step
+    longer = make_learner(lr=2e-3, warmup_ratio=0.25, total_steps=16, schedule="constant")
+    longer.load_state(short.state())
+    assert longer.scheduler.lr_lambdas[0].warmup == 1 and longer.scheduler.lr_lambdas[0].total == 16
+    assert longer.optimizer.param_groups[0]["lr"] == pytest.approx(2e-3)
+    assert run_iteration(longer, groups_of(2))["lr"] == pytest.approx(2e-3)
+
+
 def test_version_bumps_and_stale_groups_are_refused():
     learner = make_learner(updates_per_iteration=3)
     metrics = run_iteration(learner, groups_of(0))

@@ -162,6 +162,10 @@ def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypa
     run.run_training(load_config(overrides={**base, "iterations": 20, "evaluate": True, "ray.rollout_actors": 3}),
                      resume=True)
     assert built == [10, 20]
+    # Fewer iterations than the run has (a `--resume` that forgot `--set iterations=20`) are refused too.
+    with pytest.raises(ValueError, match=r"iterations was 20, now 10 .*may raise iterations, not lower them"):
+        run.run_training(load_config(overrides=base), resume=True)
+    assert built == [10, 20]
 
 
 def test_the_saved_config_keeps_no_redis_password_and_still_resumes(tmp_path, monkeypatch):
