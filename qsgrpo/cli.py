@@ -24,9 +24,18 @@ def _overrides(pairs: list[str]) -> dict:
             raise SystemExit(f"--set expects key=value, got {pair!r}")
         key = key.strip()
         parsed = yaml.safe_load(value)  # numbers, booleans and null parse as such
-        # ... except into a text field, where `name=2024` or `out_dir=on` mean the text (null still unsets)
-        out[key] = value if parsed is not None and not isinstance(parsed, str) and _text_field(key) else parsed
+        # ... except into a text field, where `name=2024`, `out_dir=on` or `out_dir=runs/exp #3` mean the
+        # text as written (YAML would read a number, a boolean, and `runs/exp` and a comment); null still
+        # unsets, and a YAML-quoted value is unquoted
+        if parsed is not None and _text_field(key) and not _yaml_quoted(value):
+            parsed = value
+        out[key] = parsed
     return out
+
+
+def _yaml_quoted(value: str) -> bool:
+    text = value.strip()
+    return len(text) >= 2 and text[0] == text[-1] and text[0] in "'\""
 
 
 def _text_field(dotted: str) -> bool:

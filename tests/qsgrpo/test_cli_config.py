@@ -46,3 +46,13 @@ def test_overrides_of_text_fields_keep_text_that_yaml_would_read_as_a_number_or_
     for text in ('"name": "2024"', '"namespace": "0042"', '"out_dir": "on"', '"model_path": null', '"k": 4',
                  '"evaluate": false'):
         assert text in done.stdout, text
+
+
+def test_overrides_of_text_fields_keep_a_hash_and_what_follows_it(tmp_path):
+    """YAML reads ` #...` as a comment: `--set out_dir="runs/exp #3"` became `runs/exp`, another
+    run's directory, whose checkpoints and metrics a fresh `qsgrpo train` then deleted."""
+    done = qsgrpo_config("--set", "out_dir=runs/exp #3", "--set", "buffer.namespace='quoted' ", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert '"out_dir": "runs/exp #3"' in done.stdout and '"namespace": "quoted"' in done.stdout
+    refused = qsgrpo_config("--set", "name=run #2", cwd=tmp_path)  # before: `run`, which the name pattern took
+    assert refused.returncode == 2 and "config error at name:" in refused.stderr, refused.stderr
