@@ -5,8 +5,9 @@ data in `<data>/redis`), a Ray head (`ray start --head --block`; GCS on a free p
 where a system Redis may listen; dashboard on 127.0.0.1:8265; Ray token auth on with
 `RAY_AUTH_TOKEN` from the environment, else a generated one), and the API (`python -m services`,
 127.0.0.1:8000; bearer token `QSGRPO_API_TOKEN` from the environment, else a generated one).
-It prints the URLs, the tokens and a `curl` that posts the toy job, then waits; Ctrl-C (or any
-child dying) stops everything it started, newest first, by process id.
+It prints the URLs, the tokens and a `curl` that posts the toy job, then waits; Ctrl-C, SIGTERM or
+SIGHUP (also while the children start), or any child dying, stops everything it started, newest
+first, by process id.
 
 The same start functions serve the tests (tests/services/conftest.py), so the quick start is what
 the tests exercise. Ray's GCS listens on all interfaces (Ray has no bind option for it); with
@@ -99,14 +100,20 @@ def spawn(name: str, args: list[str], url: str, env: dict[str, str] | None = Non
 
 
 def wait_until(ready: Callable[[], bool], child: Child, timeout_s: float, log_path: Path | None = None) -> None:
-    """Poll `ready()` until true; fail early, with the log tail, if the child exits or time runs out."""
+    """Poll `ready()` until true; fail early, with the log tail, if the child exits or time runs out.
+    Interrupted (Ctrl-C, `_interrupt`), it stops the child before the interrupt goes on: the caller
+    has no handle on it yet."""
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if not child.alive():
-            break
-        if ready():
-            return
-        time.sleep(0.2)
+    try:
+        while time.monotonic() < deadline:
+            if not child.alive():
+                break
+            if ready():
+                return
+            time.sleep(0.2)
+    except BaseException:
+        child.stop()
+        raise
     tail = log_path.read_text(errors="replace")[-3000:] if log_path and log_path.exists() else ""
     child.stop()
     raise RuntimeError(f"{child.name} did not become ready within {timeout_s} s (exit {child.proc.poll()}):\n{tail}")
@@ -258,17 +265,36 @@ def banner(children: list[Child], secret: dict[str, str]) -> str:
     ])
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def _ignore_stop_signals() -> None:
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+
+
 def _interrupt(signum, frame) -> None:
+    """The first stop signal stops everything; later ones are ignored, so that the stop runs to its end
+    (a second Ctrl-C cut it short before its SIGKILLs, and a child that ignores SIGTERM lived on)."""
+    _ignore_stop_signals()
     raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
-    children, secret = start_all(_parse(argv))
+    args = _parse(argv)
+    # Before anything starts: the children run in sessions of their own and see none of the
+    # terminal's signals, so a SIGTERM (default action: exit at once), a SIGHUP (the terminal closed)
+    # or a Ctrl-C while they start would leave those started so far running. Also when started with
+    # SIGINT ignored (a background job of a non-interactive shell inherits SIG_IGN, and Python then
+    # leaves it so): Ctrl-C / SIGINT must always stop everything.
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, _interrupt)
+    try:
+        children, secret = start_all(args)  # on any failure it stops what it started, then raises
+    except KeyboardInterrupt:
+        print("stopped while starting", file=sys.stderr)
+        return 1
     print(banner(children, secret), flush=True)
-    signal.signal(signal.SIGTERM, _interrupt)
-    # also when started with SIGINT ignored (a background job of a non-interactive shell inherits
-    # SIG_IGN, and Python then leaves it so): Ctrl-C / SIGINT must always stop everything
-    signal.signal(signal.SIGINT, _interrupt)
     try:
         while all(child.alive() for child in children):
             time.sleep(0.5)
@@ -278,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 0
     finally:
+        _ignore_stop_signals()
         stop_all(children)
 
 

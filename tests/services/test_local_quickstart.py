@@ -90,6 +90,35 @@ def test_local_stack_starts_serves_and_stops(tmp_path):
     assert not any(_listening(p) for p in (api_port, dash_port, redis_port))
 
 
+def test_a_hangup_while_the_stack_starts_stops_what_it_started(tmp_path):
+    """The stop signals were handled only once everything had started, and the children, in
+    sessions of their own, see no terminal signal: a SIGHUP (a closed terminal) or SIGTERM while the
+    Ray head started left Redis (and the starting head) running, and a second Ctrl-C during the stop
+    cut it short. Here: SIGHUP once Redis answers, SIGINT right after; nothing may be left."""
+    api_port, dash_port, redis_port, ray_port = free_port(), free_port(), free_port(), free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.local", "--data-dir", str(tmp_path / "data"), "--api-port", str(api_port),
+         "--dashboard-port", str(dash_port), "--redis-port", str(redis_port), "--ray-port", str(ray_port),
+         "--num-cpus", "1"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        env={"PATH": "/usr/bin:/bin", "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0", "HOME": str(tmp_path)})
+    try:
+        deadline = time.monotonic() + 60
+        while not _listening(redis_port):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+            time.sleep(0.05)
+        assert not _listening(dash_port)  # the Ray head is still starting
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)  # ignored: the stop goes on to its end
+        output, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1 and "stopped while starting" in output, output
+    assert not any(_listening(p) for p in (redis_port, ray_port, dash_port, api_port))
+
+
 def test_stop_all_shares_one_grace_period_then_kills_what_ignores_sigterm():
     from services.local import spawn, stop_all
 
