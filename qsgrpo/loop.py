@@ -109,6 +109,9 @@ def to_train_group(group: Group):
     versions = {m.version for m in group.members}
     if len(versions) != 1:
         raise StaleGroupError(f"group of sample {group.sample_id} mixes pi_old versions {sorted(versions)}")
+    if not all(m.token_ids for m in group.members):  # the engine had no room after the prompt (vllm_engine)
+        raise ValueError(f"sample {group.sample_id}: its prompt ({len(group.prompt_ids)} tokens) leaves no room for a "
+                         "response under engine.max_model_len; raise it or drop the sample")
     return TrainGroup(prompt_ids=list(group.prompt_ids), responses=[list(m.token_ids) for m in group.members],
                       rewards=[m.reward for m in group.members], version=versions.pop(),
                       images=tuple(group.images))

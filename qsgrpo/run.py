@@ -102,15 +102,16 @@ def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:
     some responses before their answer, and a cut response scores 0; below the shortest of them
     every reward and every gradient is 0. The job still runs; its `clip_ratio` metric shows how
     many responses were cut. It records the SFT prompts' lengths too: a longest prompt plus
-    `search.max_tokens` beyond `engine.max_model_len` lets the engine stop those responses early
+    `search.max_tokens` reaching `engine.max_model_len` lets the engine stop those responses early
     (one that cannot hold the prompt at all is `refuse_short_context`'s). Jobs that name their own
     `policy.model_path` have no manifest and get no check."""
     out = []
     prompts = (manifest or {}).get("prompt_tokens")
-    if prompts and prompts["max"] + job.search.max_tokens > job.engine.max_model_len:
-        out.append(f"engine.max_model_len = {job.engine.max_model_len} is below the longest SFT prompt "
+    if prompts and prompts["max"] + job.search.max_tokens >= job.engine.max_model_len:
+        out.append(f"engine.max_model_len = {job.engine.max_model_len} is not above the longest SFT prompt "
                    f"({prompts['max']:.0f} tokens) plus search.max_tokens = {job.search.max_tokens}: the engine "
-                   f"stops such a prompt's responses at max_model_len, before the budget")
+                   f"cuts such a prompt's responses to the room left (max_model_len - 1 - the prompt), before "
+                   f"the budget")
     lengths = (manifest or {}).get("response_tokens")
     if not lengths or lengths["max"] <= job.search.max_tokens:
         return out
@@ -123,9 +124,10 @@ def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:
 def refuse_short_context(job: JobConfig, manifest: dict | None) -> None:
     """A toy build's manifest records its SFT prompts' lengths (the train split, where the hard
     samples come from); vLLM refuses a prompt that does not fit `engine.max_model_len`, at the first
-    generate, after the engine started. Refused here, before it starts."""
+    generate, after the engine started, and one that fills it all but one token leaves no room for
+    a response (actor.vllm_engine, "Room"). Refused here, before it starts."""
     lengths = (manifest or {}).get("prompt_tokens")
-    if lengths and job.engine.max_model_len <= lengths["max"]:
+    if lengths and job.engine.max_model_len <= lengths["max"] + 1:
         raise ValueError(f"engine.max_model_len = {job.engine.max_model_len} does not hold the prompts of policy "
                          f"preset {job.policy.preset!r} (up to {lengths['max']:.0f} tokens, and a response "
                          f"needs room after them); raise it, e.g. to {int(lengths['max']) + job.search.max_tokens}")

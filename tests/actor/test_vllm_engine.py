@@ -240,6 +240,38 @@ def test_sampled_and_scored_logprobs_match_the_learner_wrapper(base_engine, hf_p
     assert scored[-1] == []
 
 
+def test_every_sequence_leaves_room_to_be_prompted_and_scored_again(base_engine, tiny_tokenizer, monkeypatch):
+    """vLLM ends a sequence at max_model_len, but refuses a prompt that long (it needs room for one
+    more token), and one refused prompt fails the whole call. A search node's prefix or a cached
+    response re-scored next iteration is such a prompt: the job crashed. Now `max_tokens` is cut to
+    the room left (max_model_len - 1 - prefix); a prefix with no room, or one vLLM refuses, gets an
+    empty "length" completion while the rest of the batch samples."""
+    limit = base_engine.config.max_model_len  # 512 (tests/actor/conftest.py)
+    vocab = len(tiny_tokenizer)
+    tight = random_prefix(limit - 1 - 5, seed=21, vocab=vocab)
+    [[filled]] = base_engine.sample([greedy(tight, max_tokens=50)])
+    assert 1 <= len(filled.token_ids) <= 5 and len(tight) + len(filled.token_ids) <= limit - 1
+    again = tight + tuple(filled.token_ids)
+    ok = random_prefix(20, seed=22, vocab=vocab)
+    over = random_prefix(limit + 8, seed=23, vocab=vocab)  # longer than the model: vLLM refuses it
+    out = base_engine.sample([greedy(again, max_tokens=50), greedy(ok, max_tokens=6),
+                              SampleRequest(over, n=2, max_tokens=6, seed=3)])
+    assert [len(r) for r in out] == [1, 1, 2]
+    assert len(again) + len(out[0][0].token_ids) <= limit - 1
+    assert len(out[1][0].token_ids) >= 1 and out[1][0].finish_reason in ("stop", "length")
+    assert all(c.token_ids == [] and c.finish_reason == "length" and c.text == "" for c in out[2])
+    if len(again) == limit - 1:
+        assert out[0][0].token_ids == [] and out[0][0].finish_reason == "length"
+    [scored] = base_engine.score([ScoreRequest(tight, tuple(filled.token_ids))])  # the cached-response path
+    assert len(scored) == len(filled.token_ids)
+    # A prompt longer than its ids say (a VLM's, its frames expanded) reaches vLLM and is refused
+    # there: the batch is tried one prompt at a time, and only that one comes back empty.
+    monkeypatch.setattr(base_engine, "config", base_engine.config.model_copy(update={"max_model_len": limit + 64}))
+    out = base_engine.sample([greedy(ok, max_tokens=6), SampleRequest(over, n=2, max_tokens=6, seed=3)])
+    assert [len(r) for r in out] == [1, 2]
+    assert len(out[0][0].token_ids) >= 1 and all(c.token_ids == [] and c.finish_reason == "length" for c in out[1])
+
+
 def test_a_second_in_process_engine_can_open_and_close_beside_the_first(base_engine, tiny_policy_dir,
                                                                          tiny_tokenizer):
     from actor.vllm_engine import EngineConfig, VLLMEngine

@@ -19,17 +19,17 @@ def job(**overrides):
     return load_config(overrides={"search.max_tokens": 300, **overrides})
 
 
-@pytest.mark.parametrize("max_model_len", [64, 276, 277])
+@pytest.mark.parametrize("max_model_len", [64, 276, 277, 278])  # 278: no room for one response token
 def test_a_context_that_cannot_hold_the_longest_prompt_is_refused(max_model_len):
     with pytest.raises(ValueError, match=rf"engine.max_model_len = {max_model_len} does not hold .* 277 tokens"):
         refuse_short_context(job(**{"engine.max_model_len": max_model_len}), MANIFEST)
 
 
 def test_a_context_shorter_than_prompt_plus_budget_is_warned_about():
-    assert refuse_short_context(job(**{"engine.max_model_len": 278}), MANIFEST) is None
-    [warning] = budget_warnings(job(**{"engine.max_model_len": 576}), MANIFEST)  # 277 + 300 = 577
-    assert "engine.max_model_len = 576" in warning and "277 tokens" in warning
-    assert budget_warnings(job(**{"engine.max_model_len": 577}), MANIFEST) == []
+    assert refuse_short_context(job(**{"engine.max_model_len": 279}), MANIFEST) is None
+    [warning] = budget_warnings(job(**{"engine.max_model_len": 577}), MANIFEST)  # room 577 - 1 - 277 = 299 < 300
+    assert "engine.max_model_len = 577" in warning and "277 tokens" in warning
+    assert budget_warnings(job(**{"engine.max_model_len": 578}), MANIFEST) == []
     assert budget_warnings(job(), None) == []  # a model_path job has no manifest
 
 

@@ -29,3 +29,10 @@ def test_the_train_group_carries_the_frames_members_tokens_rewards_and_common_ve
 def test_a_member_of_another_version_is_refused_even_behind_tau_star():
     with pytest.raises(StaleGroupError, match=r"s-7 mixes pi_old versions \[2, 3\]"):
         to_train_group(group(member([4], 2.1, 3, "mcts_best"), member([6], 0.4, 3), member([7], 0.0, 2)))
+
+
+def test_an_empty_response_is_refused_naming_the_prompt_that_left_it_no_room():
+    """The engine answers a prompt with no room left under engine.max_model_len with empty
+    completions (actor.vllm_engine, "Room"); the learner cannot train on them, and says why."""
+    with pytest.raises(ValueError, match=r"sample s-7: its prompt \(3 tokens\) leaves no room .*max_model_len"):
+        to_train_group(group(member([], 0.0, 3), member([], 0.0, 3)))

@@ -87,4 +87,4 @@ def test_the_toy_job_budget_lets_the_tiny_policy_finish_its_responses(toy_cache)
     manifest = json.loads((toy_cache / TOY_JOB["policy"]["preset"] / "manifest.json").read_text())
     job = JobConfig.model_validate(TOY_JOB)
     assert job.search.max_tokens >= manifest["response_tokens"]["max"]
-    assert manifest["prompt_tokens"]["max"] + job.search.max_tokens <= job.engine.max_model_len
+    assert manifest["prompt_tokens"]["max"] + job.search.max_tokens < job.engine.max_model_len  # room: vllm_engine
