@@ -14,8 +14,10 @@ It then records `succeeded` (with the loop's summary), `cancelled`, or `failed` 
 and (under Ray) waits 1.5 metrics export intervals so the last values reach the dashboard, whatever
 the end (a failed or cancelled job's last iterations are what its dashboard is looked at for).
 SIGTERM (Ray's `stop_job`, `docker stop`) becomes SystemExit, so a stopped driver still records
-`cancelled` (if a cancel was asked for) or `failed`. A job's Redis buffer uses the service's Redis:
-`buffer.url` is filled in from `QSGRPO_REDIS_URL` here, never taken from the body.
+`cancelled` (if a cancel was asked for) or `failed`. The end (and a failure before the job runs: a
+stored config that no longer validates, a training entry that does not import, `ray.init`) is
+recorded through a Redis outage of up to `END_RECORD_S` (10 min). A job's Redis buffer uses the
+service's Redis: `buffer.url` is filled in from `QSGRPO_REDIS_URL` here, never taken from the body.
 """
 from __future__ import annotations
 
@@ -29,7 +31,9 @@ import sys
 import time
 import traceback
 from contextlib import contextmanager
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, TypeVar
+
+import redis
 
 from qsgrpo.config import JobConfig
 from services.registry import MAX_ERROR_CHARS, JobRegistry, jsonable
@@ -110,10 +114,43 @@ def job_config(stored: dict[str, Any], redis_url: str) -> JobConfig:
     return config
 
 
+HEAD_CHARS = 2000  # of an error's message, so that the traceback's tail keeps room in MAX_ERROR_CHARS
+
+
 def error_text(exc: BaseException) -> str:
-    text = "".join(traceback.format_exception(exc))
-    head = f"{type(exc).__name__}: {exc}"
-    return (head + "\n" + text[-(MAX_ERROR_CHARS - len(head) - 1):])[:MAX_ERROR_CHARS]
+    """`Type: message` (cut to HEAD_CHARS), then as much of the traceback's end as fits, stack frames
+    first (the traceback's own last line repeats the message). Never raises: a message whose
+    `__str__` fails is named by its type alone."""
+    try:
+        head = traceback.format_exception_only(exc)[-1].strip()
+    except Exception:  # noqa: BLE001 - the error's own __str__ may raise
+        head = f"{type(exc).__name__}: <message unavailable>"
+    head = head[:HEAD_CHARS]
+    try:
+        frames = "".join(traceback.format_exception(exc)[:-1])  # the stack, without the message line
+    except Exception:  # noqa: BLE001
+        frames = ""
+    return (head + "\n" + frames[-(MAX_ERROR_CHARS - len(head) - 1):])[:MAX_ERROR_CHARS]
+
+
+END_RECORD_S = 600.0  # how long a driver keeps trying to record its job's end through a Redis outage
+T = TypeVar("T")
+
+
+def persist(what: str, call: Callable[[], T], budget_s: float = END_RECORD_S) -> T:
+    """`call()` (a registry read or write), retried through a Redis outage for `budget_s` on top of the
+    registry's own few seconds of retries: a driver that exits without recording its end leaves the
+    service only "driver ended without recording a result", the summary or the error lost."""
+    deadline, delay = time.monotonic() + budget_s, 1.0
+    while True:
+        try:
+            return call()
+        except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError) as exc:
+            if time.monotonic() + delay > deadline:
+                raise
+            log.warning("could not record %s (%s); trying again in %.0f s", what, exc, delay)
+            time.sleep(delay)
+            delay = min(2 * delay, 10.0)
 
 
 def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool, redis_url: str,
@@ -159,15 +196,18 @@ def _train_and_record(registry: JobRegistry, job_id: str, train: TrainFn, config
         with sigterm_as_exit():
             summary = train(config, resume=resume, on_iteration=on_iteration, should_stop=should_stop)
     except BaseException as exc:  # noqa: BLE001 - every way out is recorded, SystemExit included
-        if registry.cancel_requested(job_id):
-            registry.transition(job_id, ["running"], "cancelled", finished_at=time.time())
-            return 0
-        registry.transition(job_id, ["running"], "failed", error=error_text(exc), finished_at=time.time())
         log.error("job %s failed:\n%s", job_id, traceback.format_exc())
+        if persist("the cancel flag", lambda: registry.cancel_requested(job_id)):
+            persist("the cancel", lambda: registry.transition(job_id, ["running"], "cancelled", finished_at=time.time()))
+            return 0
+        error = error_text(exc)
+        persist("the failure", lambda: registry.transition(job_id, ["running"], "failed", error=error,
+                                                           finished_at=time.time()))
         return 1
     summary = jsonable(dict(summary or {}))
     state = "cancelled" if summary.get("state") == "cancelled" else "succeeded"
-    registry.transition(job_id, ["running"], state, summary=summary, finished_at=time.time())
+    persist("the result", lambda: registry.transition(job_id, ["running"], state, summary=summary,
+                                                      finished_at=time.time()))
     return 0
 
 
@@ -181,8 +221,19 @@ def main(argv: list[str] | None = None, settings: Settings | None = None) -> int
     settings = settings or get_settings()
     registry = JobRegistry.from_url(settings.redis_url, settings.redis_prefix)
     record = registry.get(args.job_id)
-    train = load_entry(settings.training_entry)
-    sink = connect_ray_metrics(record.id, record.name)
+    try:  # what can fail before the job runs: a stored config that no longer validates, the entry, Ray
+        job_config(record.config, settings.redis_url)
+        train = load_entry(settings.training_entry)
+        sink = connect_ray_metrics(record.id, record.name)
+    except Exception as exc:
+        # Recorded here, as a failure of this submission only: otherwise the job stayed queued until
+        # the service failed it with no more than the driver's exit code.
+        log.error("job %s could not start:\n%s", record.id, traceback.format_exc())
+        where = {"submission_id": args.submission_id} if args.submission_id is not None else None
+        error = error_text(exc)
+        persist("the failure", lambda: registry.transition(record.id, ["queued"], "failed", where=where, error=error,
+                                                           finished_at=time.time()))
+        return 1
     return run_job(registry, args.job_id, train, resume=args.resume, redis_url=settings.redis_url,
                    metrics_sink=sink, submission_id=args.submission_id)
 

@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Protocol
 
 from qsgrpo.config import JobConfig
-from services.registry import ACTIVE_STATES, JobRecord, JobRegistry
+from services.registry import ACTIVE_STATES, MAX_ERROR_CHARS, JobRecord, JobRegistry
 from services.settings import Settings
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -361,7 +361,7 @@ class JobService:
             target = "cancelled"
         else:
             target = "failed"
-            fields["error"] = error
+            fields["error"] = error[:MAX_ERROR_CHARS]  # Ray's message carries up to 20,000 characters of log
         self.registry.transition(record.id, [record.state], target, where=where, **fields)
         return self.registry.get(record.id)
 

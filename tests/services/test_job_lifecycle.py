@@ -286,3 +286,85 @@ def test_a_launch_failure_fails_only_its_own_attempt(service):
         service.resume(job.id)
     now = service.registry.get(job.id)
     assert (now.state, now.submission_id, now.error) == ("queued", f"qsgrpo-slow-launch-{job.id}-3", None)
+
+
+def test_an_error_is_recorded_with_its_frames_even_when_its_message_is_long_or_its_str_raises():
+    """The message came first and the traceback's last line repeats it, so a 5,000-character message
+    left no stack frame in the stored error; an exception whose __str__ raised recorded nothing."""
+    from services.driver import HEAD_CHARS, error_text
+    from services.registry import MAX_ERROR_CHARS
+
+    def deep():
+        raise ValueError("x" * 5000)
+
+    try:
+        deep()
+    except ValueError as exc:
+        text = error_text(exc)
+    assert len(text) <= MAX_ERROR_CHARS and text.startswith("ValueError: xxx") and len(text.split("\n")[0]) == HEAD_CHARS
+    assert 'in deep' in text and "File " in text
+
+    class Unprintable(Exception):
+        def __str__(self):
+            raise RuntimeError("no str")
+
+    try:
+        raise Unprintable()
+    except Unprintable as exc:
+        text = error_text(exc)
+    assert "Unprintable" in text.split("\n")[0]
+
+
+def test_a_driver_records_its_result_through_a_redis_outage_longer_than_the_registrys_retries(redis_launcher):
+    """The registry retries for about 7 s; a run that ended while Redis was down for longer exited
+    without its result, and the service then failed the job with its summary lost."""
+    import threading
+
+    from services.driver import run_job
+
+    server = redis_launcher()
+    registry = JobRegistry.from_url(server.url, prefix="outage")
+    job = JobService(registry, ScriptedLauncher()).submit(JobConfig(name="outage", iterations=1, out_dir="/data/o"), "o1")
+    restarted = threading.Timer(9.0, server.start)
+
+    def train(config, *, resume, on_iteration, should_stop):
+        on_iteration(1, {"reward_mean": 0.5})
+        server.kill()  # AOF: the record so far survives
+        restarted.start()
+        return {"state": "succeeded", "steps": 1}
+
+    try:
+        assert run_job(registry, job.id, train, resume=False, redis_url=server.url, submission_id=job.submission_id) == 0
+    finally:
+        restarted.join()
+    done = registry.get(job.id)
+    assert (done.state, done.summary, done.step) == ("succeeded", {"state": "succeeded", "steps": 1}, 1)
+    registry.close()
+
+
+def test_a_driver_that_cannot_start_its_job_records_why(service, redis_server):
+    """A training entry that does not import (or a stored config that no longer validates, or
+    ray.init) failed before the driver's recording began: the job stayed queued, and the service
+    later failed it with only the driver's exit code."""
+    from services.driver import main
+    from services.settings import Settings
+
+    job = _submit(service, "no-entry")
+    settings = Settings(redis_url=redis_server, redis_prefix=service.registry._prefix,
+                        training_entry="no_such_module:run_training")
+    assert main(["--job-id", job.id, "--submission-id", "an-older-one"], settings=settings) == 1
+    assert service.registry.get(job.id).state == "queued"  # another submission's driver changes nothing
+    assert main(["--job-id", job.id, "--submission-id", job.submission_id], settings=settings) == 1
+    failed = service.registry.get(job.id)
+    assert failed.state == "failed" and failed.error.startswith("ModuleNotFoundError: No module named 'no_such_module'")
+
+
+def test_the_services_own_error_is_cut_to_the_registrys_limit(service):
+    """Ray's message for a failed entrypoint carries up to 20,000 characters of its log."""
+    from services.registry import MAX_ERROR_CHARS
+
+    job = _submit(service, "chatty")
+    service.registry.transition(job.id, ["queued"], "running")
+    service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "log line\n" * 2500)
+    failed = service.get(job.id)
+    assert failed.state == "failed" and len(failed.error) == MAX_ERROR_CHARS
