@@ -38,6 +38,7 @@ class Completion:
     finish_reason: str  # "stop" (EOS or a stop string) or "length"
     cached_tokens: int = 0  # prefix tokens of this request served from the prefix cache
     version: int = 0  # policy version that produced it
+    prompt_tokens: int | None = None  # the prompt's length as the engine ran it (a VLM's frames expanded); None: the ids'
 
 
 @dataclass(frozen=True)

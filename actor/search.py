@@ -18,7 +18,9 @@ Contracts and settled points:
   samples drop out of later batches.
 - `max_tokens` bounds the whole response: a node's suffix gets what its units left (at least 1).
 - Stats: `cached_prefix_tokens` sums `Completion.cached_tokens`; `prefix_tokens` sums the length of
-  the prefix each completion continued (so their ratio is the prefix-cache hit rate).
+  the prefix each completion continued, as the engine counted it (`Completion.prompt_tokens`: a VLM
+  prompt's frames expand, and the cached count is of the expanded prompt), so their ratio is the
+  prefix-cache hit rate.
 - tau*_mcts = the highest-reward response of Omega_mcts; on ties the earliest generated.
 """
 from __future__ import annotations
@@ -154,7 +156,8 @@ class _Search:
             self.tree.backpropagate(node, edge, response.reward)
             self.stats.generated_tokens += len(completion.token_ids)
             self.stats.cached_prefix_tokens += completion.cached_tokens
-            self.stats.prefix_tokens += len(node.prefix_ids)
+            self.stats.prefix_tokens += (len(node.prefix_ids) if completion.prompt_tokens is None
+                                         else completion.prompt_tokens)
         self.stats.simulations += 1
         best = best_response(self.omega_mcts)
         self.stats.best_reward = None if best is None else best.reward

@@ -253,7 +253,7 @@ class VLLMEngine:
         self._stats.cached_prompt_tokens += cached
         self._stats.generated_tokens += len(token_ids)
         return Completion(token_ids=token_ids, text=text, logprobs=logprobs, finish_reason=sequence.finish_reason,
-                          cached_tokens=cached, version=self._version)
+                          cached_tokens=cached, version=self._version, prompt_tokens=len(output.prompt_token_ids))
 
     def _prompt(self, prefix_ids: Sequence[int], images: Sequence[str]) -> dict:
         if not prefix_ids:

@@ -224,3 +224,17 @@ def test_a_qs_grpo_worker_refuses_a_tokenizer_without_the_step_tag():
     with pytest.raises(ValueError, match="no </think_step> token"):
         RolloutWorker(None, None, bare, JobConfig.model_validate({"mode": "qs_grpo"}))
     RolloutWorker(None, None, bare, JobConfig.model_validate({"mode": "grpo"}))
+
+
+def test_the_prefix_count_is_the_prompt_as_the_engine_ran_it():
+    """A VLM prompt runs with its frames expanded, and the engine's cached count is of that prompt:
+    the hit ratio's denominator is the same length (`Completion.prompt_tokens`), not the ids'."""
+    import dataclasses
+
+    class Expanding(ScriptedEngine):  # as if each prompt held frames worth 30 more tokens
+        def sample(self, requests):
+            return [[dataclasses.replace(c, prompt_tokens=len(r.prefix_ids) + 30) for c in out]
+                    for r, out in zip(requests, super().sample(requests))]
+
+    (res,) = search_many(Expanding(scenario(), version=7), [task()], config())
+    assert res.stats.prefix_tokens == 4 * (2 + 30) + 4 * (5 + 30) + 4 * (6 + 30)

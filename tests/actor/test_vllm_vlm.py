@@ -69,6 +69,10 @@ def test_frames_reach_vllm_and_the_learner_scores_what_the_engine_sampled(vlm_po
     [[other]] = vlm_engine.sample([SampleRequest(prefix, n=1, max_tokens=24, seed=1, images=frames[::-1])])
     assert again.token_ids == out[0].token_ids
     assert other.logprobs != out[0].logprobs  # the frames, in their order, reach the model
+    # The engine runs the prompt with each frame's placeholder expanded, and counts its prefix-cache
+    # hits on that: the search's hit ratio divides by this length (Completion.prompt_tokens), which a
+    # division by the ids' length could push past 1.
+    assert out[0].prompt_tokens > len(prefix) and len(prefix) < again.cached_tokens <= again.prompt_tokens
     model = load_policy(model_dir)
     learner = learner_logprobs(model, processor, prefix, frames, out)
     with torch.no_grad():  # the learner's own path: prompt and frames once for the group
