@@ -35,7 +35,7 @@ from services.local import free_port, start_ray_head
 from tests.services.clusters import RayHead, head_env
 from tests.services.fake_training import expected_metrics
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(420)
 ITERATIONS = 20  # the kill comes at step 2: 18 iterations of 0.3 s (FAKE_ITER_S) to spare
 GATED_ENTRY = "tests.services.gated_training:run_training"
 QUEUED_GRACE_S = 15.0  # above the default QSGRPO_RAY_TIMEOUT_S (10 s); a first submission takes over 1 s
@@ -100,7 +100,9 @@ def test_a_job_on_a_lost_ray_head_is_failed_then_resumes_on_the_new_one(api_fact
             assert never["state"] == "failed" and never["error"].startswith("driver never started (UNKNOWN, "), never
             assert f"no record of submission {waiting['submission_id']}" in never["error"]
             assert client.post(f"/jobs/{job_id}/resume").status_code == 200
-            done = api.wait_for_state(client, job_id, {"succeeded", "failed"}, timeout_s=120)
+            # 240 s: a fresh head starts its first job slowly on a loaded host (a CI run with other work
+            # beside it took over 120 s to start the resumed driver)
+            done = api.wait_for_state(client, job_id, {"succeeded", "failed"}, timeout_s=240)
             series = client.get(f"/jobs/{job_id}/metrics").json()["series"]
         assert done["state"] == "succeeded", done["error"]
         assert done["summary"]["resumed_from"] == checkpoint and done["attempts"] == 2

@@ -317,15 +317,16 @@ def test_an_error_is_recorded_with_its_frames_even_when_its_message_is_long_or_i
 
 def test_a_driver_records_its_result_through_a_redis_outage_longer_than_the_registrys_retries(redis_launcher):
     """The registry retries for about 7 s; a run that ended while Redis was down for longer exited
-    without its result, and the service then failed the job with its summary lost."""
+    without its result, and the service then failed the job with its summary lost. (Here the
+    registry retries for 0.15 s, and the outage lasts 2 s.)"""
     import threading
 
     from services.driver import run_job
 
     server = redis_launcher()
-    registry = JobRegistry.from_url(server.url, prefix="outage")
+    registry = JobRegistry.from_url(server.url, prefix="outage", retries=2, backoff_s=0.05)
     job = JobService(registry, ScriptedLauncher()).submit(JobConfig(name="outage", iterations=1, out_dir="/data/o"), "o1")
-    restarted = threading.Timer(9.0, server.start)
+    restarted = threading.Timer(2.0, server.start)
 
     def train(config, *, resume, on_iteration, should_stop):
         on_iteration(1, {"reward_mean": 0.5})
