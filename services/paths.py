@@ -109,9 +109,7 @@ def holding_run(root: Path, out_dir: Path) -> Path | None:
 def out_dir_taken(value: str, taken: OutDirTaken) -> dict[str, Any]:
     """The 422 error for an out_dir that job `taken.owner` writes, or that holds or lies inside
     that job's (registry.OutDirTaken)."""
-    whose = f"is job {taken.owner}'s" if taken.relation == "is" else \
-        f"{taken.relation} job {taken.owner}'s out_dir {taken.claimed}"
-    return _error(("out_dir",), f"out_dir {whose} (a new job clears its out_dir's checkpoints, and no job's out_dir "
+    return _error(("out_dir",), f"out_dir {taken.whose} (a new job clears its out_dir's checkpoints, and no job's out_dir "
                                 "may lie inside another's): resume that job or choose another out_dir",
                   "out_dir_taken", value)
 

@@ -183,10 +183,15 @@ class OutDirTaken(ValueError):
             return "is"
         return "lies inside" if self.out_dir.startswith(self.claimed.rstrip("/") + "/") else "holds"
 
-    def __str__(self) -> str:
+    @property
+    def whose(self) -> str:
+        """What follows "out_dir": "is job X's", or "holds" / "lies inside" "job X's out_dir D"."""
         if self.relation == "is":
-            return f"out_dir {self.out_dir} is job {self.owner}'s"
-        return f"out_dir {self.out_dir} {self.relation} job {self.owner}'s out_dir {self.claimed}"
+            return f"is job {self.owner}'s"
+        return f"{self.relation} job {self.owner}'s out_dir {self.claimed}"
+
+    def __str__(self) -> str:
+        return f"out_dir {self.out_dir} {self.whose}"
 
 
 class JobRegistry:
