@@ -165,8 +165,8 @@ spec:
           readinessProbe:
             httpGet: {path: /healthz, port: http}
             periodSeconds: 10
-          livenessProbe:
-            httpGet: {path: /healthz, port: http}
+          livenessProbe:  # /livez asks nothing of Redis: a restart would not mend a Redis outage
+            httpGet: {path: /livez, port: http}
             periodSeconds: 30
             failureThreshold: 5
           volumeMounts:

@@ -4,9 +4,10 @@
 unless given), the Redis registry and the launcher are built on first use and kept on `app.state`,
 so importing this module or creating the app reads no environment and opens no connection.
 
-`BearerAuth` answers 401 to a request without the token on any path but `/healthz` before its
-body is read (found by tests/reliability/test_api_fuzz.py: FastAPI parses a JSON body before it
-runs dependencies, so an unauthenticated POST with malformed JSON got a 422 instead of a 401).
+`BearerAuth` answers 401 to a request without the token on any path but the probes
+(`routes.OPEN_PATHS`: /healthz, /livez) before its body is read (found by
+tests/reliability/test_api_fuzz.py: FastAPI parses a JSON body before it runs dependencies, so
+an unauthenticated POST with malformed JSON got a 422 instead of a 401).
 
 Errors map to structured responses: unknown job 404, state conflict 409, a body over
 `QSGRPO_MAX_BODY_BYTES` 413 (checked on Content-Length before anything is read, and again while
@@ -33,7 +34,7 @@ from fastapi.responses import JSONResponse
 
 from services.launcher import JobConflict, JobService, LaunchError, make_launcher
 from services.registry import JobNotFound, JobRegistry
-from services.routes import UNAUTHORIZED, health_router, jobs_router, meta_router, token_matches
+from services.routes import OPEN_PATHS, UNAUTHORIZED, health_router, jobs_router, meta_router, token_matches
 from services.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -75,7 +76,7 @@ class BodySizeLimit:
 class BearerAuth:
     """ASGI middleware: 401 for every HTTP request but those to `open_paths` without the token."""
 
-    def __init__(self, app, settings: Callable[[], Settings], open_paths: frozenset[str] = frozenset({"/healthz"})):
+    def __init__(self, app, settings: Callable[[], Settings], open_paths: frozenset[str] = OPEN_PATHS):
         self.app = app
         self.settings = settings
         self.open_paths = open_paths

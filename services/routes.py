@@ -1,9 +1,11 @@
 """HTTP routes of the job API: validate, delegate to `JobService`, shape the response (STYLE 10).
 
-Every route but `/healthz` (including `/openapi.json`) requires `Authorization: Bearer
-<QSGRPO_API_TOKEN>` when a token is configured (401 otherwise, compared in constant time by
-`token_matches`). `services.app.BearerAuth` refuses such requests before their body is read; the
-`require_token` dependency here declares the scheme in the OpenAPI schema and checks again.
+Every route but the probes `/healthz` (readiness: Redis answers) and `/livez` (liveness: the
+server answers; it asks nothing of Redis or Ray) requires `Authorization: Bearer
+<QSGRPO_API_TOKEN>` when a token is configured, `/openapi.json` included (401 otherwise,
+compared in constant time by `token_matches`). `services.app.BearerAuth` refuses such requests
+before their body is read; the `require_token` dependency here declares the scheme in the OpenAPI
+schema and checks again.
 The `POST /jobs` body is `JobConfig`; its paths are then confined to the data root (422 naming
 the field, `services.paths`).
 """
@@ -22,7 +24,7 @@ from services.dashboard import render_dashboard
 from services.launcher import JobService
 from services.paths import confine_job_config, out_dir_taken
 from services.registry import OutDirTaken, new_job_id
-from services.schemas import Health, JobCreated, JobDetail, JobList, JobSummary, MetricsSeries
+from services.schemas import Health, JobCreated, JobDetail, JobList, JobSummary, Liveness, MetricsSeries
 from services.settings import Settings
 
 _bearer = HTTPBearer(auto_error=False, description="QSGRPO_API_TOKEN")
@@ -59,6 +61,7 @@ def require_token(settings: SettingsDep,
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"})
 
 
+OPEN_PATHS = frozenset({"/healthz", "/livez"})  # the probes: no token, nothing but their status
 health_router = APIRouter()
 meta_router = APIRouter(dependencies=[Depends(require_token)], include_in_schema=False)
 jobs_router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)],
@@ -73,6 +76,14 @@ def healthz(jobs: JobsDep):
         redis_ok = False
     body = Health(status="ok" if redis_ok else "degraded", redis=redis_ok)
     return JSONResponse(body.model_dump(), status_code=200 if redis_ok else 503)
+
+
+@health_router.get("/livez", response_model=Liveness)
+def livez() -> Liveness:
+    """200 while the server answers requests, whatever Redis and Ray are doing: a liveness probe on
+    /healthz restarted the API through a Redis outage, which a restart cannot mend. A plain `def`, so
+    it runs in the thread pool the other routes run in and stops answering when they cannot."""
+    return Liveness(status="ok")
 
 
 @jobs_router.post("", status_code=status.HTTP_201_CREATED, response_model=JobCreated,

@@ -73,3 +73,7 @@ class MetricsSeries(BaseModel):
 class Health(BaseModel):
     status: str
     redis: bool
+
+
+class Liveness(BaseModel):
+    status: str

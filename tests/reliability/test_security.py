@@ -57,16 +57,17 @@ def app_routes() -> list[tuple[str, str]]:
     return out
 
 
-def test_every_route_of_the_app_but_healthz_needs_the_token(live, figures):
+def test_every_route_of_the_app_but_the_probes_needs_the_token(live, figures):
     routes = app_routes()
-    assert ("POST", "/jobs") in routes and ("GET", "/openapi.json") in routes and ("GET", "/healthz") in routes
+    assert ("POST", "/jobs") in routes and ("GET", "/openapi.json") in routes
+    assert ("GET", "/healthz") in routes and ("GET", "/livez") in routes
     checked = 0
     for headers in ({}, {"Authorization": f"Bearer wrong-{live.token}"}, {"Authorization": f"Basic {live.token}"}):
         with httpx.Client(base_url=live.url, headers=headers, timeout=30) as client:
             for method, path in routes:
                 reply = client.request(method, path, content=b"{not json" if method == "POST" else None,
                                        headers={"Content-Type": "application/json"})
-                if path == "/healthz":
+                if path in ("/healthz", "/livez"):
                     assert reply.status_code == 200, reply.text
                 else:
                     assert reply.status_code == 401 and reply.headers["www-authenticate"] == "Bearer", (method, path)

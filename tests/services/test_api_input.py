@@ -151,7 +151,7 @@ def _routes(live) -> list[tuple[str, str]]:
     return routes + [("GET", "/openapi.json")]
 
 
-def test_every_route_but_healthz_needs_the_token(live):
+def test_every_route_but_the_probes_needs_the_token(live):
     routes = _routes(live)
     assert {path for _, path in routes} >= {"/jobs", "/jobs/0123456789ab", "/jobs/0123456789ab/metrics",
                                             "/jobs/0123456789ab/cancel", "/jobs/0123456789ab/resume",
@@ -159,18 +159,44 @@ def test_every_route_but_healthz_needs_the_token(live):
     for token in (None, "wrong-" + live.token, live.token[:-1]):
         with live.client(token=token) as client:
             for method, path in routes:
-                if path == "/healthz":
+                if path in ("/healthz", "/livez"):
                     continue
                 reply = client.request(method, path, json={} if method == "POST" else None)
                 assert reply.status_code == 401, (token, method, path, reply.text)
                 assert reply.headers["www-authenticate"] == "Bearer"
     with live.client(token=None) as client:
-        health = client.get("/healthz")
+        health, alive = client.get("/healthz"), client.get("/livez")
     assert health.status_code == 200 and health.json() == {"status": "ok", "redis": True}
+    assert alive.status_code == 200 and alive.json() == {"status": "ok"}
     with live.client() as client:
         assert client.get("/jobs").status_code == 200
         assert client.get("/jobs/0123456789ab").status_code == 404
         assert client.get("/jobs/not-an-id").status_code == 422
+
+
+def test_only_readiness_asks_redis_so_a_redis_outage_does_not_fail_liveness(api_factory, redis_launcher):
+    """deploy/kuberay.yaml restarts the API pod when its liveness probe fails. That probe was /healthz,
+    so a Redis outage longer than its failure threshold (2.5 min) restarted the API, which cannot
+    mend Redis. /healthz is now the readiness probe only (503 while Redis is down), and /livez, the
+    liveness probe, answers while Redis is down."""
+    server = redis_launcher(aof=True)
+    api = api_factory(ray=False, QSGRPO_REDIS_URL=server.url)
+    try:
+        with api.client(token=None) as client:
+            before = client.get("/healthz")
+            server.kill()
+            try:
+                down, alive, jobs = client.get("/healthz"), client.get("/livez"), client.get("/jobs")
+            finally:
+                server.start()
+            back = client.get("/healthz")
+    finally:
+        api.stop()
+    assert before.status_code == 200 and before.json() == {"status": "ok", "redis": True}
+    assert down.status_code == 503 and down.json() == {"status": "degraded", "redis": False}
+    assert alive.status_code == 200 and alive.json() == {"status": "ok"}
+    assert jobs.status_code == 401  # no token: the outage opens nothing
+    assert back.status_code == 200 and back.json() == {"status": "ok", "redis": True}
 
 
 def test_unauthenticated_malformed_body_gets_401_not_422(live):

@@ -33,6 +33,18 @@ def test_every_service_is_gated_on_healthy_dependencies(compose):
     assert set(services["ray-worker"]["depends_on"]) == {"ray-head"}
 
 
+def test_the_kuberay_api_is_live_on_livez_and_ready_on_healthz():
+    from services.app import create_app
+    from services.routes import OPEN_PATHS
+
+    api = next(c for doc in yaml.safe_load_all((ROOT / "deploy" / "kuberay.yaml").read_text())
+               if doc["kind"] == "Deployment" for c in doc["spec"]["template"]["spec"]["containers"]
+               if c["name"] == "api")
+    assert api["livenessProbe"]["httpGet"]["path"] == "/livez"  # asks nothing of Redis
+    assert api["readinessProbe"]["httpGet"]["path"] == "/healthz"
+    assert {"/livez", "/healthz"} == OPEN_PATHS <= {route.path for route in create_app().routes}
+
+
 def test_redis_has_aof_and_a_required_password(compose):
     command = compose["services"]["redis"]["command"]
     assert command[command.index("--appendonly") + 1] == "yes"
