@@ -9,10 +9,11 @@ around the pieces, without changing what runs:
     rollout        = engine sampling + scoring + search/group bookkeeping   (time_rollout)
       engine       = wall time of `engine.sample` calls (bench.common.TimedEngine)
       scoring      = wall time of the reward calls (the worker's reward function, wrapped)
-    ref log-probs  = learner.ref_logprobs      (the old log-probs come from the update's first
-                                                forward pass, learner.update(old=None): in forward/backward)
+    ref log-probs  = learner.ref_logprobs      (includes collating the groups' batches, which the
+                                                update reuses; the old log-probs come from the update's
+                                                first forward pass, learner.update(old=None))
     optimiser      = AdamW `optimizer.step`    forward/backward = time_update - optimiser
-                                                (includes collation and gradient clipping)
+                                                (includes gradient clipping)
     weight push    = time_weight_push (export + engine reload + prefix-cache reset)
 The first iteration is reported separately (first-call costs); the table shows the mean of the rest.
 
@@ -21,7 +22,10 @@ the same SFT weights runs ref log-probs and one update (as the loop does: old lo
 first forward pass), and a bare forward+backward of the same model (plain next-token cross-entropy
 over the same padded batches, group by group, no optimiser) runs on the same batches, once per
 optimiser step the update takes (`optim.updates_per_iteration`, 1 by default), so both sides make
-the same passes; `--repeats` alternating rounds, medians. Tokens = padded prompt+response
+the same passes, in the same precision (`optim.compute_dtype`); `--repeats` alternating rounds,
+medians. The bare passes' batches are collated before any timing, as the update's are (it reuses
+the reference pass's), so the update-only ratio times passes alone on both sides and the
+ref+update ratio also charges the learner its collation. Tokens = padded prompt+response
 positions the model processes per pass; rates count the trained tokens, per pass times passes.
 Reported: learner tokens/s (update only, and ref+update) as ratios to the bare forward+backward
 (target >= 0.7). The learner runs each group's prompt once (learner.model.group_logprobs), the bare
@@ -72,31 +76,49 @@ def prompt_once_tokens(groups) -> int:
     return sum(len(g.prompt_ids) + len(g.responses) * max(len(r) for r in g.responses) for g in groups)
 
 
-def bare_forward_backward(model, groups, pad_id: int) -> None:
+def bare_batches(groups, pad_id: int, device) -> tuple[list, list]:
+    """The bare passes' inputs, collated and moved once, before any timing (the learner's update also
+    reuses the batches its reference pass collated): right-padded rows, and each group's prompt once."""
+    from learner.model import collate, collate_group
+
+    padded = [collate([g.prompt_ids] * len(g.responses), g.responses, pad_id).to(device) for g in groups]
+    return padded, [collate_group(g.prompt_ids, g.responses, pad_id).to(device) for g in groups]
+
+
+def pass_precision(compute_dtype: str, device):
+    """The learner's pass precision (`Learner._logprobs`) for the bare passes too: bfloat16 autocast
+    or nothing, so a job run with `optim.compute_dtype=bfloat16` is compared with bfloat16 passes."""
+    import contextlib
+
+    import torch
+
+    if compute_dtype == "float32":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def bare_forward_backward(model, batches) -> None:
     """Next-token cross-entropy over the same right-padded batches as the learner, then backward; no step."""
     import torch.nn.functional as F
 
-    from learner.model import collate
-
     model.zero_grad(set_to_none=True)
-    for g in groups:
-        batch = collate([g.prompt_ids] * len(g.responses), g.responses, pad_id).to(model.device)
+    for batch in batches:
         logits = model(input_ids=batch.input_ids, attention_mask=batch.attention_mask).logits
         targets = batch.input_ids[:, 1:].masked_fill(batch.attention_mask[:, 1:] == 0, -100)
         loss = F.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(), targets.reshape(-1))
-        (loss / len(groups)).backward()
+        (loss / len(batches)).backward()
     model.zero_grad(set_to_none=True)
 
 
-def bare_prompt_once(model, groups, pad_id: int) -> None:
+def bare_prompt_once(model, group_batches) -> None:
     """The same cross-entropy and backward as `bare_forward_backward`, each group's prompt run once
     as the learner runs it (learner.model.group_logprobs): the learner's own overhead, for reading."""
-    from learner.model import collate_group, group_logprobs
+    from learner.model import group_logprobs
 
     model.zero_grad(set_to_none=True)
-    for g in groups:
-        values, mask = group_logprobs(model, collate_group(g.prompt_ids, g.responses, pad_id).to(model.device))
-        (-(values * mask).sum() / mask.sum() / len(groups)).backward()
+    for batch in group_batches:
+        values, mask = group_logprobs(model, batch)
+        (-(values * mask).sum() / mask.sum() / len(group_batches)).backward()
     model.zero_grad(set_to_none=True)
 
 
@@ -164,14 +186,21 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
         watch.wrap(fn)()
         return watch.seconds
 
+    padded, once_batches = bare_batches(groups, pad_id, learner.device)
+    passes = range(job.optim.updates_per_iteration)  # as many passes as the update's steps
+
+    def bare(fn, batches) -> None:
+        with pass_precision(job.optim.compute_dtype, learner.device):
+            for _ in passes:
+                fn(bare_model, batches)
+
     logp_s, update_s, bare_s, once_s = [], [], [], []
     for _ in range(repeats):
         ref = []
         logp_s.append(timed(lambda: ref.extend(learner.ref_logprobs(groups))))
         update_s.append(timed(lambda: learner.update(groups, None, ref)))
-        passes = range(job.optim.updates_per_iteration)  # as many passes as the update's steps
-        bare_s.append(timed(lambda: [bare_forward_backward(bare_model, groups, pad_id) for _ in passes]))
-        once_s.append(timed(lambda: [bare_prompt_once(bare_model, groups, pad_id) for _ in passes]))
+        bare_s.append(timed(lambda: bare(bare_forward_backward, padded)))
+        once_s.append(timed(lambda: bare(bare_prompt_once, once_batches)))
     tokens = padded_tokens(groups)
     update, once = statistics.median(update_s), statistics.median(once_s)
     return {"device": str(learner.device), "tokens_per_pass": tokens, "prompt_once_positions_per_pass": prompt_once_tokens(groups),

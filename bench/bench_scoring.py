@@ -20,6 +20,7 @@ if __name__ == "__main__":  # one core, pinned before numpy loads; importing the
         os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -79,7 +80,7 @@ def run(scenes: int, per_scene: int, seed: int, repeats: int) -> dict:
     result: dict = {"scenes": scenes, "responses_per_scene": per_scene, "trajectories": count, "repeats": repeats}
     for name, fn in phases.items():
         rates = sorted(count / t for t in _timed(fn, repeats))
-        result[name] = rates[len(rates) // 2]  # the median run
+        result[name] = statistics.median(rates)
         result[name.replace("_per_s", "_runs_per_s")] = rates
     result["mean_pdms_of_perturbed"] = float(np.mean([pdm_score(p, s.scene).score for s, g in pairs for p in g]))
     result["threads"] = 1

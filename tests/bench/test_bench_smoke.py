@@ -227,6 +227,51 @@ def test_the_learner_bench_runs_its_sides_on_the_learners_device(toy_cache):
     assert r["tokens_per_pass"] == bench_learner.padded_tokens(groups)
 
 
+def test_the_learner_benchs_bare_passes_take_the_jobs_precision_and_batches_collated_untimed(toy_cache, monkeypatch):
+    """A job with `optim.compute_dtype=bfloat16` runs the learner's passes under bfloat16 autocast;
+    the bare passes it is compared with ran float32. And the bare passes collated their batches in
+    the timed call, while the learner's update reuses the batches its reference pass collated.
+    Now both bare sides run under the job's precision, on batches collated before the timers."""
+    import torch
+
+    from learner.learner import TrainGroup
+    from learner.model import Batch, GroupBatch
+    from policy.tokenizer import load_tokenizer, special_ids
+    from qsgrpo.config import load_config
+
+    seen = []
+
+    def recorder(kind, real):
+        def fn(model, batches):
+            seen.append((kind, torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu"),
+                         [type(b) for b in batches]))
+            return real(model, batches)
+        return fn
+
+    monkeypatch.setattr(bench_learner, "bare_forward_backward", recorder("padded", bench_learner.bare_forward_backward))
+    monkeypatch.setattr(bench_learner, "bare_prompt_once", recorder("once", bench_learner.bare_prompt_once))
+    groups = [TrainGroup([5, 6, 7], [[8, 9], [10]], [1.0, 0.0]), TrainGroup([5], [[11, 12, 13], [14]], [0.0, 2.0])]
+    model_dir = toy_cache / "tiny" / "model"
+    pad = special_ids(load_tokenizer(model_dir))["pad"]
+    for dtype, autocast in (("bfloat16", True), ("float32", False)):
+        seen.clear()
+        job = load_config(overrides={"policy.preset": "tiny", "policy.cache_dir": str(toy_cache),
+                                     "optim.device": "cpu", "optim.compute_dtype": dtype})
+        bench_learner.side_by_side(job, str(model_dir), groups, pad, 1)
+        assert [(k, on) for k, on, _, _ in seen] == [("padded", autocast), ("once", autocast)], dtype
+        if autocast:
+            assert {d for _, _, d, _ in seen} == {torch.bfloat16}
+        assert seen[0][3] == [Batch, Batch] and seen[1][3] == [GroupBatch, GroupBatch]
+
+
+def test_the_scoring_median_of_an_even_number_of_runs_is_the_mean_of_the_middle_two(monkeypatch):
+    """`rates[len // 2]` reported the faster of two runs as their median."""
+    monkeypatch.setattr(bench_scoring, "_timed", lambda fn, repeats: [2.0, 1.0][:repeats])
+    result = bench_scoring.run(scenes=1, per_scene=2, seed=0, repeats=2)
+    assert result["pdms_per_s"] == pytest.approx((2 / 2.0 + 2 / 1.0) / 2)  # 2 trajectories in 2 s and in 1 s
+    assert result["pdms_runs_per_s"] == [1.0, 2.0]
+
+
 def test_the_vlm_learner_bench_runs_and_counts_the_frames_each_side_encodes(tmp_path, capsys, monkeypatch):
     """A tiny run end to end: 3 responses to 2 frames of 56 px (4 x 4 patches of 14 each, 4 tokens after
     the 2 x 2 merge); the padded sides encode the frames once per response, the learner once per group
