@@ -20,8 +20,10 @@ the random-prefix call runs as one batch), and measured side by side in one run:
     reward scoring and tree bookkeeping; the plain round scores nothing, so the ratio charges the
     search for its rewards), their ratio (target >= 0.8), the search's time split, its
     engine calls and batch sizes, and its prefix-cache hit ratio = cached prefix tokens / prefix
-    tokens requested (target >= 0.8). Rounds alternate plain, search, plain, ... `--repeats` times
-    with fresh seeds; the ratio of the medians is reported.
+    tokens requested (target >= 0.8). Rounds alternate plain, search, plain, ... `--repeats`
+    times; the ratio of the medians is reported. Neither side's requests carry a seed (they draw
+    from the engine's), as neither a job's rollouts nor the search's do: a seeded request takes
+    vLLM's per-request generator path, slower, and before 2026-12-24 only the plain side did.
 
 Prints tables and writes JSON (default bench/results/engine.json, shape in bench/common.py).
 Usage: python bench/bench_engine.py [--preset default] [--model DIR] [--samples 8] [--repeats 3]
@@ -126,9 +128,9 @@ def search_vs_plain(engine, tokenizer, samples, job, repeats: int, warmup=()) ->
         engine.sample([SampleRequest(tuple(encode_prompt(tokenizer, s)), n=config.b, max_tokens=config.max_tokens)
                        for s in warmup])
     plains, searches = [], []
-    for rep in range(repeats):
+    for _ in range(repeats):
         requests = [SampleRequest(p, n=config.b, max_tokens=config.max_tokens, temperature=config.temperature,
-                                  top_p=config.top_p, seed=1000 * rep + i) for i, p in enumerate(prompts)]
+                                  top_p=config.top_p) for p in prompts]  # unseeded, as the search's requests are
         engine.reset_prefix_cache()
         started = time.perf_counter()
         outputs = engine.sample(requests)

@@ -7,8 +7,14 @@ plain `Receiver`s that only receive the state dict (no vLLM), so this is transpo
 
     push bandwidth  = N * state-dict bytes / (put + all N receive calls)
     copy bandwidth  = state-dict bytes / (one copy of the same state dict into memory already
-                      allocated and touched: `dst[k].copy_(v)`, after one untimed pass)
+                      allocated and touched: `dst[k].copy_(v)`, after one untimed pass, with as
+                      many threads as Ray's put copies with: `copy_threads()`)
     ratio           = push / copy          (issue 6 target: >= 0.5 on one node)
+
+Ray's put copies every buffer of 1 MiB or more into the object store with 6 threads of its own
+(`MEMCOPY_THREADS` in Ray's serialization code, whatever torch's thread count), so the copy it is
+held against runs min(6, CPUs) torch threads; before 2026-12-24 it ran the bench's one thread,
+which favoured the push. The one-thread copy stays in the JSON (`copy_1thread_s`).
 
 The copy is into warm memory because that is the fastest plain copy: a fresh `{k: v.clone()}`
 also pays the kernel for every new page it touches (measured on the AMD EPYC host: 1.1-1.4 GB/s for
@@ -37,6 +43,7 @@ Usage: python bench/bench_weight_push.py [--actors 1,2,4] [--synthetic-mb 500] [
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -48,6 +55,12 @@ sys.path.insert(0, str(ROOT))
 from bench.common import Run, format_table, machine_line, ratio, set_threads, target, targets_table, toy_policy  # noqa: E402
 
 FORMATS = ("torch", "wire", "wire+copy")
+RAY_MEMCOPY_THREADS = 6  # the threads Ray's serializer copies a buffer of >= 1 MiB into the store with
+
+
+def copy_threads() -> int:
+    """Threads for the baseline copy: as many as Ray's put copies with, on this machine's CPUs."""
+    return min(RAY_MEMCOPY_THREADS, os.cpu_count() or 1)
 
 
 def synthetic_state_dict(megabytes: float, rows: int = 2048, cols: int = 1024) -> dict:
@@ -82,17 +95,23 @@ def on_wire(state_dict: dict, fmt: str):
     raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
 
 
-def copy_seconds(state_dict: dict, repeats: int) -> list[float]:
-    """Seconds of each of `repeats` copies into one destination allocated and touched beforehand."""
+def copy_seconds(state_dict: dict, repeats: int, threads: int = 1) -> list[float]:
+    """Seconds of each of `repeats` copies into one destination allocated and touched beforehand,
+    with `threads` torch threads (this process's count is restored afterwards)."""
     import torch
 
     target = {k: torch.empty_like(v) for k, v in state_dict.items()}
-    copy_into(target, state_dict)  # untimed: the kernel maps the destination's pages here
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        copy_into(target, state_dict)
-        times.append(time.perf_counter() - started)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        copy_into(target, state_dict)  # untimed: the kernel maps the destination's pages here
+        times = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            copy_into(target, state_dict)
+            times.append(time.perf_counter() - started)
+    finally:
+        torch.set_num_threads(before)
     return times
 
 
@@ -164,7 +183,9 @@ def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materializ
 
 def measure(name: str, state_dict: dict, actor_counts, repeats: int) -> list[dict]:
     nbytes = state_bytes(state_dict)
-    copy_s, clone_s = copy_seconds(state_dict, repeats), clone_seconds(state_dict, repeats)
+    threads = copy_threads()
+    copy_s, clone_s = copy_seconds(state_dict, repeats, threads), clone_seconds(state_dict, repeats)
+    copy_1thread_s = copy_seconds(state_dict, repeats, 1)
     rows = []
     receivers_all = [make_receiver().remote() for _ in range(max(actor_counts))]
     import ray
@@ -176,6 +197,7 @@ def measure(name: str, state_dict: dict, actor_counts, repeats: int) -> list[dic
             push = push_seconds(receivers_all[:n], payload, nbytes, repeats, materialize=fmt == "wire+copy")
             rows.append({"state_dict": name, "bytes": nbytes, "tensors": len(state_dict), "format": fmt, "actors": n,
                          **push, "copy_s": statistics.median(copy_s), "copy_runs_s": copy_s,
+                         "copy_threads": threads, "copy_1thread_s": statistics.median(copy_1thread_s),
                          "clone_s": statistics.median(clone_s),
                          **bandwidths(nbytes, n, push["push_s"], statistics.median(copy_s))})
         del payload

@@ -137,6 +137,28 @@ def test_every_timed_random_prefix_call_starts_with_an_empty_prefix_cache():
     assert out["tokens_per_call"] == [2 * 2 * 3] * 2 and out["sequences_per_call"] == 4
 
 
+def test_neither_side_of_search_vs_plain_seeds_its_requests(toy_cache):
+    """The plain side's requests carried seeds and the search's none: in vLLM only a seeded request
+    takes the per-request generator path (slower), so the ratio favoured the search. Neither does
+    now, as neither a job's rollouts nor its search does."""
+    from driving.scenes import generate_samples
+    from policy.tokenizer import load_tokenizer
+    from qsgrpo.config import load_config
+
+    class Recording(_ColdCacheEngine):
+        def sample(self, requests):
+            self.events.extend(("seed", r.seed) for r in requests)
+            return super().sample(requests)
+
+    engine = Recording()
+    job = load_config(overrides={"policy.preset": "tiny", "policy.cache_dir": str(toy_cache)})
+    samples = generate_samples(2, 0, split="train")
+    out = bench_engine.search_vs_plain(engine, load_tokenizer(toy_cache / "tiny" / "model"), samples, job, 2)
+    seeds = [e[1] for e in engine.events if isinstance(e, tuple)]
+    assert len(seeds) > 2 * len(samples) and set(seeds) == {None}
+    assert len(out["plain_rounds"]) == len(out["search_rounds"]) == 2
+
+
 def _search_result(sample_id, tokens, cached, prefix, rewards):
     from actor.search import Response, SearchResult, SearchStats
 
@@ -172,6 +194,25 @@ def test_engine_report_mentions_the_targets():
 def test_bandwidths_by_hand():
     b = bench_weight_push.bandwidths(nbytes=1000, actors=4, push_s=2.0, copy_s=0.5)
     assert b == {"push_bytes_per_s": 2000.0, "copy_bytes_per_s": 2000.0, "push_over_copy": 1.0}
+
+
+def test_the_copy_baseline_runs_as_many_threads_as_rays_put_and_restores_the_count(monkeypatch):
+    """Ray's put copies buffers of >= 1 MiB with 6 threads of its own; the baseline copy ran one."""
+    import os
+
+    import torch
+
+    assert bench_weight_push.copy_threads() == min(6, os.cpu_count())
+    seen = []
+    real = bench_weight_push.copy_into
+    monkeypatch.setattr(bench_weight_push, "copy_into", lambda t, s: (seen.append(torch.get_num_threads()), real(t, s)))
+    before = torch.get_num_threads()
+    sd = bench_weight_push.synthetic_state_dict(0.01, rows=10, cols=25)
+    for threads in (1, 2):
+        seen.clear()
+        times = bench_weight_push.copy_seconds(sd, 2, threads=threads)
+        assert len(times) == 2 and seen == [threads] * 3  # the untimed pass and two timed ones
+        assert torch.get_num_threads() == before
 
 
 def test_synthetic_state_dict_size_and_wire_formats():
