@@ -33,8 +33,12 @@ Two state dicts: the toy policy's (`--preset`, as the learner exports it) and a 
   - "wire+copy": as "wire", and each receiver also copies every tensor into memory of its own,
     the one copy an engine's weight load makes (into its existing parameters: buffers the receiver
     keeps from push to push): the bound for a receiver that must own the bytes.
-Each (size, format, N) point is the median of `--repeats` pushes after one untimed push (which
-also gives each receiver its buffers); copies are timed in the same run.
+Each (size, format, N) point is the median of `--repeats` pushes after untimed ones (which also
+give each receiver its buffers): as many as fill the object store once (`--store-mb` / state-dict
+size, at least one). A put into store memory no put has used yet pays the kernel for its pages:
+measured on an AMD EPYC (AVX512) host with the 1500 MB store and one untimed push, the 503 MB
+"wire" pushes to one actor took 0.515, 0.153 and 0.039 s, the third landing where the untimed
+one had; copies are timed in the same run.
 The Ray object store is capped at `--store-mb` (this machine is small).
 
 Prints a table and writes JSON (default bench/results/weight_push.json, shape in bench/common.py).
@@ -160,14 +164,23 @@ def make_receiver():
     return Receiver
 
 
-def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materialize: bool = False) -> dict:
-    """Median seconds of put + receive on every receiver; checks every receiver got every byte."""
+def warmup_pushes(store_bytes: int, nbytes: int) -> int:
+    """Untimed pushes before a point's timed ones: enough to fill the object store once, so that
+    every timed put lands on pages the store has touched before (module docstring)."""
+    return max(1, -(-store_bytes // max(nbytes, 1)))
+
+
+def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materialize: bool = False,
+                 warmups: int = 1) -> dict:
+    """Median seconds of put + receive on every receiver after `warmups` untimed pushes; checks
+    every receiver got every byte."""
     import ray
 
     totals, puts = [], []
-    warm = ray.put(payload)
-    ray.get([r.receive.remote(warm, -1, materialize) for r in receivers])  # untimed warm-up
-    del warm
+    for _ in range(warmups):
+        warm = ray.put(payload)
+        ray.get([r.receive.remote(warm, -1, materialize) for r in receivers])
+        del warm
     for version in range(repeats):
         started = time.perf_counter()
         ref = ray.put(payload)
@@ -181,8 +194,9 @@ def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materializ
     return {"push_s": statistics.median(totals), "put_s": statistics.median(puts), "push_runs_s": totals}
 
 
-def measure(name: str, state_dict: dict, actor_counts, repeats: int) -> list[dict]:
+def measure(name: str, state_dict: dict, actor_counts, repeats: int, store_bytes: int = 0) -> list[dict]:
     nbytes = state_bytes(state_dict)
+    warmups = warmup_pushes(store_bytes, nbytes)
     threads = copy_threads()
     copy_s, clone_s = copy_seconds(state_dict, repeats, threads), clone_seconds(state_dict, repeats)
     copy_1thread_s = copy_seconds(state_dict, repeats, 1)
@@ -194,10 +208,11 @@ def measure(name: str, state_dict: dict, actor_counts, repeats: int) -> list[dic
     for fmt in FORMATS:
         payload = on_wire(state_dict, fmt)
         for n in actor_counts:
-            push = push_seconds(receivers_all[:n], payload, nbytes, repeats, materialize=fmt == "wire+copy")
+            push = push_seconds(receivers_all[:n], payload, nbytes, repeats, materialize=fmt == "wire+copy",
+                                warmups=warmups)
             rows.append({"state_dict": name, "bytes": nbytes, "tensors": len(state_dict), "format": fmt, "actors": n,
                          **push, "copy_s": statistics.median(copy_s), "copy_runs_s": copy_s,
-                         "copy_threads": threads, "copy_1thread_s": statistics.median(copy_1thread_s),
+                         "copy_threads": threads, "warmup_pushes": warmups, "copy_1thread_s": statistics.median(copy_1thread_s),
                          "clone_s": statistics.median(clone_s),
                          **bandwidths(nbytes, n, push["push_s"], statistics.median(copy_s))})
         del payload
@@ -233,9 +248,10 @@ def main(argv=None) -> None:
              log_to_driver=False, namespace="bench-weight-push",
              runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}})
     try:
-        rows = measure(f"toy policy ({args.preset})", toy, counts, args.repeats)
+        store = args.store_mb << 20
+        rows = measure(f"toy policy ({args.preset})", toy, counts, args.repeats, store)
         rows += measure(f"synthetic {args.synthetic_mb:.0f} MB", synthetic_state_dict(args.synthetic_mb), counts,
-                        args.repeats)
+                        args.repeats, store)
     finally:
         ray.shutdown()
     # the target is the backend's push ("wire"; "wire+copy" adds the engine load's own copy), for

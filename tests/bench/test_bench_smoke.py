@@ -215,6 +215,14 @@ def test_the_copy_baseline_runs_as_many_threads_as_rays_put_and_restores_the_cou
         assert torch.get_num_threads() == before
 
 
+def test_warmup_pushes_fill_the_object_store_once():
+    """A put into store memory no put has used yet is slow (first-touch pages), so each point's
+    untimed pushes fill the store once: ceil(store / state dict), at least one."""
+    assert bench_weight_push.warmup_pushes(1500 << 20, 503_316_480) == 4  # 1572.9 MB / 503.3 MB = 3.1
+    assert bench_weight_push.warmup_pushes(1000, 500) == 2 and bench_weight_push.warmup_pushes(1000, 501) == 2
+    assert bench_weight_push.warmup_pushes(0, 500) == 1 and bench_weight_push.warmup_pushes(100, 500) == 1
+
+
 def test_synthetic_state_dict_size_and_wire_formats():
     sd = bench_weight_push.synthetic_state_dict(0.01, rows=10, cols=25)  # 1000-byte tensors -> 10 of them
     assert len(sd) == 10 and bench_weight_push.state_bytes(sd) == 10_000
