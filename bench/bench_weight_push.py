@@ -7,14 +7,18 @@ plain `Receiver`s that only receive the state dict (no vLLM), so this is transpo
 
     push bandwidth  = N * state-dict bytes / (put + all N receive calls)
     copy bandwidth  = state-dict bytes / (one copy of the same state dict into memory already
-                      allocated and touched: `dst[k].copy_(v)`, after one untimed pass, with as
-                      many threads as Ray's put copies with: `copy_threads()`)
+                      allocated and touched: `dst[k].copy_(v)`, after one untimed pass; the
+                      faster of one torch thread and as many as Ray's put copies with)
     ratio           = push / copy          (issue 6 target: >= 0.5 on one node)
 
 Ray's put copies every buffer of 1 MiB or more into the object store with 6 threads of its own
 (`MEMCOPY_THREADS` in Ray's serialization code, whatever torch's thread count), so the copy it is
-held against runs min(6, CPUs) torch threads; before 2026-12-24 it ran the bench's one thread,
-which favoured the push. The one-thread copy stays in the JSON (`copy_1thread_s`).
+held against runs both ways, one thread and min(6, CPUs) threads (`copy_threads()`), and the faster
+median counts; before 2026-12-24 it ran one thread only, which favoured the push where more
+threads copy faster. Neither way wins everywhere: on a 2-core AMD EPYC (AVX512) host two threads
+copied the 503 MB state dict in 0.016-0.024 s against 0.026-0.027 s for one, and in another run,
+with Ray's processes busy beside it, in 0.053 s against 0.028 s. The JSON keeps both
+(`copy_1thread_s`, `copy_nthreads_s`) and which one counted (`copy_threads_used`).
 
 The copy is into warm memory because that is the fastest plain copy: a fresh `{k: v.clone()}`
 also pays the kernel for every new page it touches (measured on the AMD EPYC host: 1.1-1.4 GB/s for
@@ -119,6 +123,13 @@ def copy_seconds(state_dict: dict, repeats: int, threads: int = 1) -> list[float
     return times
 
 
+def baseline_copy(state_dict: dict, repeats: int, threads: int) -> tuple[int, dict[int, list[float]]]:
+    """The copy's runs with one torch thread and with `threads` (at least 5 runs each: copies are
+    cheap, so the medians are steadier), and the thread count whose median is lower, which counts."""
+    by_threads = {n: copy_seconds(state_dict, max(5, repeats), n) for n in sorted({1, threads})}
+    return min(by_threads, key=lambda n: statistics.median(by_threads[n])), by_threads
+
+
 def clone_seconds(state_dict: dict, repeats: int) -> list[float]:
     """Seconds of each of `repeats` fresh `{k: v.clone()}` (allocation and first touch included)."""
     times = []
@@ -197,14 +208,14 @@ def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materializ
 def measure(name: str, state_dict: dict, actor_counts, repeats: int, store_bytes: int = 0) -> list[dict]:
     nbytes = state_bytes(state_dict)
     warmups = warmup_pushes(store_bytes, nbytes)
-    threads = copy_threads()
-    copy_s, clone_s = copy_seconds(state_dict, repeats, threads), clone_seconds(state_dict, repeats)
-    copy_1thread_s = copy_seconds(state_dict, repeats, 1)
-    rows = []
-    receivers_all = [make_receiver().remote() for _ in range(max(actor_counts))]
     import ray
 
-    ray.get([r.ready.remote() for r in receivers_all])
+    receivers_all = [make_receiver().remote() for _ in range(max(actor_counts))]
+    ray.get([r.ready.remote() for r in receivers_all])  # Ray's processes up before the copies are timed
+    threads = copy_threads()
+    used, by_threads = baseline_copy(state_dict, repeats, threads)
+    copy_s, clone_s = by_threads[used], clone_seconds(state_dict, repeats)
+    rows = []
     for fmt in FORMATS:
         payload = on_wire(state_dict, fmt)
         for n in actor_counts:
@@ -212,7 +223,9 @@ def measure(name: str, state_dict: dict, actor_counts, repeats: int, store_bytes
                                 warmups=warmups)
             rows.append({"state_dict": name, "bytes": nbytes, "tensors": len(state_dict), "format": fmt, "actors": n,
                          **push, "copy_s": statistics.median(copy_s), "copy_runs_s": copy_s,
-                         "copy_threads": threads, "warmup_pushes": warmups, "copy_1thread_s": statistics.median(copy_1thread_s),
+                         "copy_threads_used": used, "copy_1thread_s": statistics.median(by_threads[1]),
+                         "copy_nthreads_s": statistics.median(by_threads[threads]), "copy_threads": threads,
+                         "warmup_pushes": warmups,
                          "clone_s": statistics.median(clone_s),
                          **bandwidths(nbytes, n, push["push_s"], statistics.median(copy_s))})
         del payload

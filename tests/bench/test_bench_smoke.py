@@ -215,6 +215,17 @@ def test_the_copy_baseline_runs_as_many_threads_as_rays_put_and_restores_the_cou
         assert torch.get_num_threads() == before
 
 
+def test_the_copy_baseline_is_the_faster_of_one_thread_and_rays_count(monkeypatch):
+    """Two threads beat one on a quiet host and lose to it beside busy Ray processes; the faster counts."""
+    for two, one, used in ((0.016, 0.027, 2), (0.053, 0.028, 1)):
+        times = {1: one, 2: two}
+        monkeypatch.setattr(bench_weight_push, "copy_seconds", lambda sd, repeats, n: [times[n]] * repeats)
+        chosen, runs = bench_weight_push.baseline_copy({}, 3, 2)
+        assert chosen == used and runs == {1: [one] * 5, 2: [two] * 5}
+    chosen, runs = bench_weight_push.baseline_copy({}, 7, 1)  # one CPU: one way only
+    assert chosen == 1 and list(runs) == [1]
+
+
 def test_warmup_pushes_fill_the_object_store_once():
     """A put into store memory no put has used yet is slow (first-touch pages), so each point's
     untimed pushes fill the store once: ceil(store / state dict), at least one."""
