@@ -8,13 +8,14 @@ plain `Receiver`s that only receive the state dict (no vLLM), so this is transpo
     push bandwidth  = N * state-dict bytes / (put + all N receive calls)
     copy bandwidth  = state-dict bytes / (one copy of the same state dict into memory already
                       allocated and touched: `dst[k].copy_(v)`, after one untimed pass; the
-                      faster of one torch thread and as many as Ray's put copies with)
+                      faster of one torch thread and min(6, CPUs) threads)
     ratio           = push / copy          (issue 6 target: >= 0.5 on one node)
 
-Ray's put copies every buffer of 1 MiB or more into the object store with 6 threads of its own
-(`MEMCOPY_THREADS` in Ray's serialization code, whatever torch's thread count), so the copy it is
-held against runs both ways, one thread and min(6, CPUs) threads (`copy_threads()`), and the faster
-median counts; before 2026-12-24 it ran one thread only, which favoured the push where more
+Ray's put copies every buffer of more than 1 MiB into the object store with 6 threads of its own
+(`MEMCOPY_THREADS` in Ray's serialization code, whatever torch's thread count) and a smaller one
+with one `memcpy`, so the copy it is held against, the fastest plain copy, runs both ways, one
+thread and min(6, CPUs) threads (`copy_threads()`), and the faster median counts, whatever the
+tensors' sizes; before 2026-12-24 it ran one thread only, which favoured the push where more
 threads copy faster. Neither way wins everywhere: on a 2-core AMD EPYC (AVX512) host two threads
 copied the 503 MB state dict in 0.016-0.024 s against 0.026-0.027 s for one, and in another run,
 with Ray's processes busy beside it, in 0.053 s against 0.028 s. The JSON keeps both
@@ -39,10 +40,11 @@ Two state dicts: the toy policy's (`--preset`, as the learner exports it) and a 
     keeps from push to push): the bound for a receiver that must own the bytes.
 Each (size, format, N) point is the median of `--repeats` pushes after untimed ones (which also
 give each receiver its buffers): as many as fill the object store once (`--store-mb` / state-dict
-size, at least one). A put into store memory no put has used yet pays the kernel for its pages:
-measured on an AMD EPYC (AVX512) host with the 1500 MB store and one untimed push, the 503 MB
-"wire" pushes to one actor took 0.515, 0.153 and 0.039 s, the third landing where the untimed
-one had; copies are timed in the same run.
+size, at least one): a point's first timed pushes were slow, and more untimed ones shortened them.
+Measured on an AMD EPYC (AVX512) host with the 1500 MB store, the 503 MB "wire" pushes to one
+actor took 0.515, 0.153 and 0.039 s after one untimed push, and 0.151, 0.042 and 0.042 s after
+four; why the first stays slow was not found (the store had taken 503 MB "torch" objects before
+it), and the median of three is a steady push. Copies are timed in the same run.
 The Ray object store is capped at `--store-mb` (this machine is small).
 
 Prints a table and writes JSON (default bench/results/weight_push.json, shape in bench/common.py).
@@ -63,11 +65,12 @@ sys.path.insert(0, str(ROOT))
 from bench.common import Run, format_table, machine_line, ratio, set_threads, target, targets_table, toy_policy  # noqa: E402
 
 FORMATS = ("torch", "wire", "wire+copy")
-RAY_MEMCOPY_THREADS = 6  # the threads Ray's serializer copies a buffer of >= 1 MiB into the store with
+RAY_MEMCOPY_THREADS = 6  # the threads Ray's serializer copies a buffer of > 1 MiB into the store with
 
 
 def copy_threads() -> int:
-    """Threads for the baseline copy: as many as Ray's put copies with, on this machine's CPUs."""
+    """The baseline copy's second thread count: as many as Ray's put copies a large buffer with,
+    on this machine's CPUs."""
     return min(RAY_MEMCOPY_THREADS, os.cpu_count() or 1)
 
 
@@ -176,8 +179,8 @@ def make_receiver():
 
 
 def warmup_pushes(store_bytes: int, nbytes: int) -> int:
-    """Untimed pushes before a point's timed ones: enough to fill the object store once, so that
-    every timed put lands on pages the store has touched before (module docstring)."""
+    """Untimed pushes before a point's timed ones: enough to fill the object store once (module
+    docstring: a point's first pushes were slow)."""
     return max(1, -(-store_bytes // max(nbytes, 1)))
 
 

@@ -197,7 +197,7 @@ def test_bandwidths_by_hand():
 
 
 def test_the_copy_baseline_runs_as_many_threads_as_rays_put_and_restores_the_count(monkeypatch):
-    """Ray's put copies buffers of >= 1 MiB with 6 threads of its own; the baseline copy ran one."""
+    """Ray's put copies buffers of over 1 MiB with 6 threads of its own; the baseline copy ran one."""
     import os
 
     import torch
@@ -227,8 +227,8 @@ def test_the_copy_baseline_is_the_faster_of_one_thread_and_rays_count(monkeypatc
 
 
 def test_warmup_pushes_fill_the_object_store_once():
-    """A put into store memory no put has used yet is slow (first-touch pages), so each point's
-    untimed pushes fill the store once: ceil(store / state dict), at least one."""
+    """A point's first timed pushes were slow after one untimed push, so each point's untimed
+    pushes fill the store once: ceil(store / state dict), at least one."""
     assert bench_weight_push.warmup_pushes(1500 << 20, 503_316_480) == 4  # 1572.9 MB / 503.3 MB = 3.1
     assert bench_weight_push.warmup_pushes(1000, 500) == 2 and bench_weight_push.warmup_pushes(1000, 501) == 2
     assert bench_weight_push.warmup_pushes(0, 500) == 1 and bench_weight_push.warmup_pushes(100, 500) == 1
