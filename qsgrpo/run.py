@@ -291,7 +291,8 @@ def _flat(tree: dict, prefix: str = "") -> dict:
 
 
 def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable[[int, dict], None] | None = None,
-                 should_stop: Callable[[], bool] | None = None, progress: bool = False) -> dict:
+                 should_stop: Callable[[], bool] | None = None, progress: bool = False,
+                 on_resume: Callable[[int], None] | None = None) -> dict:
     started = time.time()
     out = Path(job.out_dir)
     if resume:
@@ -309,6 +310,8 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         # An in-process buffer dies with the job, so its checkpoints hold its entries; Redis keeps its own.
         snapshot = rollouts.buffer if job.buffer.backend == "memory" else None
         start = resume_step(job, learner, snapshot) if resume else 0
+        if resume and on_resume is not None:  # the service drops its series' steps after `start`
+            on_resume(start)
         if start:
             rollouts.push_weights(learner.export_weights(), learner.version)
         elif rollouts.buffer is not None and not resume:

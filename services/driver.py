@@ -9,7 +9,12 @@ late, after a cancel that could not stop it and a resume), and calls the trainin
 - `on_iteration(step, metrics)`: append the metrics to the registry and set one Ray Gauge per
   metric (`qsgrpo_<name>`, tagged with the job id and name; exported as `ray_qsgrpo_<name>` by the
   Ray metrics agent for the dashboard's Prometheus/Grafana), when running under Ray;
-- `should_stop()`: read the job's cancel flag, so a cancel stops the loop between iterations.
+- `should_stop()`: read the job's cancel flag, so a cancel stops the loop between iterations;
+- `on_resume(step)`, passed only to an entry that takes it (`qsgrpo.run:run_training` does): a
+  resumed run calls it with the checkpoint step it continues from, before its first iteration, and
+  the registry's series drops the later steps, which the interrupted attempt's work after that
+  checkpoint had recorded (also if the resumed run stops before recording one; an entry without it
+  gets the same drop at its first recorded step).
 It then records `succeeded` (with the loop's summary), `cancelled`, or `failed` with the error,
 and (under Ray) waits 1.5 metrics export intervals so the last values reach the dashboard, whatever
 the end (a failed or cancelled job's last iterations are what its dashboard is looked at for).
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import logging
 import os
 import re
@@ -182,19 +188,32 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
     def should_stop() -> bool:
         return registry.cancel_requested(job_id)
 
+    callbacks: dict[str, Callable] = {"on_iteration": on_iteration, "should_stop": should_stop}
+    if takes_keyword(train, "on_resume"):
+        callbacks["on_resume"] = lambda step: registry.drop_steps_after(job_id, step)
     try:
-        return _train_and_record(registry, job_id, train, config, resume, on_iteration, should_stop)
+        return _train_and_record(registry, job_id, train, config, resume, callbacks)
     finally:
         if metrics_sink is not None and recorded:
             metrics_sink.flush()
 
 
+def takes_keyword(fn: Callable, name: str) -> bool:
+    """Whether `fn` accepts keyword argument `name` (by name or through **kwargs)."""
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # no signature to read: pass only the contract's own callbacks
+        return False
+    return any(p.name == name and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) or p.kind == p.VAR_KEYWORD
+               for p in params)
+
+
 def _train_and_record(registry: JobRegistry, job_id: str, train: TrainFn, config: JobConfig, resume: bool,
-                      on_iteration: Callable[[int, dict], None], should_stop: Callable[[], bool]) -> int:
+                      callbacks: dict[str, Callable]) -> int:
     """`train`, then its end state in the registry; the exit code."""
     try:
         with sigterm_as_exit():
-            summary = train(config, resume=resume, on_iteration=on_iteration, should_stop=should_stop)
+            summary = train(config, resume=resume, **callbacks)
     except BaseException as exc:  # noqa: BLE001 - every way out is recorded, SystemExit included
         log.error("job %s failed:\n%s", job_id, traceback.format_exc())
         if persist("the cancel flag", lambda: registry.cancel_requested(job_id)):

@@ -312,6 +312,24 @@ class JobRegistry:
 
         self._call(write)
 
+    def drop_steps_after(self, job_id: str, step: int) -> None:
+        """Remove the series' steps after `step` and make `step` the job's latest, with its metrics (or
+        none): a resumed attempt continues from its checkpoint at `step`, so what the thrown-away
+        attempt recorded after it is gone, even if the resumed one never records an iteration."""
+        key = self._job_key(job_id)
+
+        def write() -> None:
+            later = [k for k in self._client.hkeys(f"{key}:metrics") if int(_text(k)) > step]
+            kept = self._client.hget(f"{key}:metrics", str(step)) if step > 0 else None
+            pipe = self._client.pipeline(transaction=True)
+            if later:
+                pipe.hdel(f"{key}:metrics", *later)
+            pipe.hset(key, mapping=_encode({"step": step, "metrics": json.loads(_text(kept)) if kept else {},
+                                            "updated_at": time.time()}))
+            pipe.execute()
+
+        self._call(write)
+
     def metrics(self, job_id: str) -> list[dict[str, Any]]:
         """The per-iteration series, ordered by step."""
         raw = self._call(lambda: self._client.hgetall(f"{self._job_key(job_id)}:metrics"))

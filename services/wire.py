@@ -4,8 +4,8 @@ Ray pickles torch tensors in-band: a `ray.put` of a torch state dict copies ever
 each receiving actor deserialises its own private replica. numpy arrays instead travel out-of-band
 and reach every actor on the node as zero-copy, read-only views of the shared object store
 (`bench/bench_weight_push.py` measures both). So the Ray backend sends `WireWeights`: each tensor's
-bytes as a numpy array, plus the torch dtype where numpy has no equal one (bfloat16 and the float8
-types travel as same-width integer views). The engine's weight load copies the tensors into its
+bytes as a numpy array, plus the torch dtype where numpy has no equal one (bfloat16, the float8
+types and packed float4 travel as same-width integer views). The engine's weight load copies the tensors into its
 own parameters, which is the only copy a receiver makes.
 
     wire = to_wire(state_dict)        # learner side: no copy for CPU tensors (detach + numpy view)
@@ -25,7 +25,8 @@ import torch
 
 # torch dtypes without a numpy equivalent -> the integer type of the same width they travel as
 _VIEWED = {torch.bfloat16: torch.int16}
-for _name in ("float8_e4m3fn", "float8_e5m2", "float8_e4m3fnuz", "float8_e5m2fnuz"):
+for _name in ("float8_e4m3fn", "float8_e5m2", "float8_e4m3fnuz", "float8_e5m2fnuz", "float8_e8m0fnu",
+              "float4_e2m1fn_x2"):  # every one-byte torch dtype numpy lacks (fp4 x2: two values per byte)
     if hasattr(torch, _name):
         _VIEWED[getattr(torch, _name)] = torch.uint8
 

@@ -182,8 +182,11 @@ def test_resume_continues_at_the_checkpoint_step(qs_run, toy_cache, tmp_path):
     assert ckpt is not None and json.loads((ckpt / "meta.json").read_text())["step"] == 2
     # a longer job resumed from the 2-iteration run's directory continues at step 3
     longer = job.model_copy(update={"iterations": 3})
-    summary = run_training(longer, resume=True)
+    resumed_at, steps = [], []  # on_resume (the service drops its series' later steps) comes first
+    summary = run_training(longer, resume=True, on_resume=resumed_at.append,
+                           on_iteration=lambda step, m: steps.append((resumed_at[:], step)))
     assert summary["resumed_from"] == 2 and summary["step"] == 3
+    assert resumed_at == [2] and steps == [([2], 3)]
     rows = _rows(run)
     assert [r["step"] for r in rows] == [1, 2, 3]
     assert rows[2]["version"] == 3

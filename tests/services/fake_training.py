@@ -2,10 +2,10 @@
 
 It is a fake of a *different* component: these tests are about the control plane (HTTP, registry,
 Ray job submission, driver), so they need a loop with the same contract whose timing and metrics
-are known exactly. Contract kept: `run_training(config, *, resume, on_iteration, should_stop)`;
+are known exactly. Contract kept: `run_training(config, *, resume, on_iteration, should_stop, on_resume)`;
 should_stop() is checked between iterations (cancel returns {"state": "cancelled"}); a checkpoint
 (`checkpoint.json`, the last completed step) is written into `config.out_dir` every iteration and
-`resume=True` continues after it. Iteration time: FAKE_TRAINING_ITER_S seconds (default 0.2).
+`resume=True` continues after it, calling `on_resume(step)` first. Iteration time: FAKE_TRAINING_ITER_S seconds (default 0.2).
 A job whose name starts with "fail" raises at step 2. Metrics of step s are `expected_metrics(s)`.
 """
 from __future__ import annotations
@@ -27,11 +27,13 @@ def expected_metrics(step: int) -> dict:
     }
 
 
-def run_training(config, *, resume=False, on_iteration=None, should_stop=None) -> dict:
+def run_training(config, *, resume=False, on_iteration=None, should_stop=None, on_resume=None) -> dict:
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / "checkpoint.json"
     start = json.loads(checkpoint.read_text())["step"] if resume and checkpoint.exists() else 0
+    if resume and on_resume is not None:
+        on_resume(start)
     delay = float(os.environ.get("FAKE_TRAINING_ITER_S", "0.2"))
     for step in range(start + 1, config.iterations + 1):
         if should_stop is not None and should_stop():

@@ -158,6 +158,50 @@ def test_a_resumed_driver_drops_the_series_steps_its_checkpoint_throws_away(serv
     assert service.registry.get(job.id).step == 3
 
 
+def test_a_resumed_attempt_that_records_nothing_still_drops_the_thrown_away_steps(service, redis_server):
+    """A review's repro: the later steps were dropped only at the resumed driver's first recorded
+    iteration, so a resumed run that failed, was cancelled or killed before recording one left the
+    interrupted attempt's steps 3 and 4 (and step 4 as the job's) for good, while its metrics.jsonl
+    had been cut back to the checkpoint. `on_resume(step)` drops them before the first iteration."""
+    from services.driver import run_job
+
+    job = _submit(service, "redo-none")
+    for step in (1, 2, 3, 4):
+        service.registry.record_iteration(job.id, step, {"attempt": 1})
+    service.registry.transition(job.id, ["queued"], "failed")
+    resumed = service.resume(job.id)
+
+    def train(config, *, resume, on_iteration, should_stop, on_resume):  # resumes from 2, dies in 3
+        on_resume(2)
+        raise RuntimeError("died in iteration 3")
+
+    rc = run_job(service.registry, job.id, train, resume=True, redis_url=redis_server,
+                 submission_id=resumed.submission_id)
+    record = service.registry.get(job.id)
+    assert rc == 1 and record.state == "failed" and "died in iteration 3" in record.error
+    assert [(e["step"], e["attempt"]) for e in service.registry.metrics(job.id)] == [(1, 1), (2, 1)]
+    assert record.step == 2 and record.metrics == {"step": 2, "attempt": 1}
+
+
+def test_on_resume_goes_only_to_an_entry_that_takes_it():
+    from services.driver import takes_keyword
+
+    def plain(config, *, resume, on_iteration, should_stop): ...
+    def kw(config, **kwargs): ...
+    def named(config, *, resume, on_iteration, should_stop, on_resume=None): ...
+    assert (takes_keyword(plain, "on_resume"), takes_keyword(kw, "on_resume"), takes_keyword(named, "on_resume")) == \
+        (False, True, True)
+
+
+def test_a_resume_from_step_0_drops_the_whole_series(service):
+    job = _submit(service, "redo-all")
+    for step in (1, 2):
+        service.registry.record_iteration(job.id, step, {"attempt": 1})
+    service.registry.drop_steps_after(job.id, 0)
+    assert service.registry.metrics(job.id) == [] and service.registry.get(job.id).step == 0
+    assert service.registry.get(job.id).metrics == {}
+
+
 def test_a_failed_jobs_last_metrics_are_flushed_to_ray_too(service, redis_server):
     """The driver waits for Ray's metrics export before it exits (deploy/README); before, only after a
     success, so a failed job's dashboard lost the iterations before its failure. The sink stands in

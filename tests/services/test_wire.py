@@ -38,6 +38,19 @@ def test_round_trip_keeps_names_dtypes_shapes_and_values():
     assert_same(from_wire(wire), sd)
 
 
+@pytest.mark.parametrize("name", ["float8_e4m3fn", "float8_e5m2", "float8_e4m3fnuz", "float8_e5m2fnuz",
+                                  "float8_e8m0fnu", "float4_e2m1fn_x2"])
+def test_every_one_byte_torch_dtype_numpy_lacks_round_trips_bit_for_bit(name):
+    """A review found float8_e8m0fnu and float4_e2m1fn_x2 missing: `to_wire` raised on them."""
+    if not hasattr(torch, name):
+        pytest.skip(f"this torch has no {name}")
+    raw = torch.randint(0, 256, (4, 6), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    tensor = raw.view(getattr(torch, name))
+    back = from_wire(to_wire({"w": tensor}))["w"]
+    assert back.dtype == tensor.dtype and back.shape == tensor.shape
+    assert torch.equal(back.view(torch.uint8), raw)
+
+
 def test_no_copy_on_either_side_for_contiguous_cpu_tensors():
     sd = state_dict()
     wire = to_wire(sd)
