@@ -45,24 +45,36 @@ class BufferEntry:
         data = json.loads(text)  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         if not isinstance(data, dict) or set(data) != set(cls.__dataclass_fields__):
             raise ValueError(f"not a BufferEntry: {text!r:.200}")
-        for name, kind in (("sample_id", str), ("text", str), ("token_ids", list), ("reward", (int, float)),
-                           ("version", int), ("created_at", (int, float))):
-            value = data[name]
-            if not isinstance(value, kind) or isinstance(value, bool):
-                raise ValueError(f"BufferEntry {data['sample_id']!r:.80}: {name} is {value!r:.80}, "
-                                 f"not {getattr(kind, '__name__', 'a number')}")
+        _check_types(data)
         entry = cls(**{**data, "reward": float(data["reward"]), "created_at": float(data["created_at"])})
         entry.validate()
         return entry
 
     def validate(self) -> None:
-        """Raise ValueError unless the entry can be stored (finite reward, non-empty id)."""
-        if not isinstance(self.sample_id, str) or not self.sample_id:
+        """Raise ValueError unless the entry can be stored and read back by `from_json`: every field
+        of its type, a non-empty id, a finite reward, int token ids. (Before, a float version was
+        stored, and then every read of its namespace raised.)"""
+        _check_types({name: getattr(self, name) for name in self.__dataclass_fields__})
+        if not self.sample_id:
             raise ValueError("sample_id must be a non-empty string")
         if not math.isfinite(self.reward):
             raise ValueError(f"reward must be finite, got {self.reward!r}")
         if not all(isinstance(t, int) and not isinstance(t, bool) for t in self.token_ids):
             raise ValueError("token_ids must be ints")
+
+
+_FIELD_TYPES = (("sample_id", str), ("text", str), ("token_ids", (list, tuple)), ("reward", (int, float)),
+                ("version", int), ("created_at", (int, float)))
+
+
+def _check_types(values: dict) -> None:
+    """ValueError naming the first field of `values` (a BufferEntry's) whose value is not of its
+    type; a bool is no number here."""
+    for name, kind in _FIELD_TYPES:
+        value = values[name]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise ValueError(f"BufferEntry {values['sample_id']!r:.80}: {name} is {value!r:.80}, "
+                             f"not {getattr(kind, '__name__', 'a number' if name != 'token_ids' else 'a list')}")
 
 
 def check_namespace(namespace: str) -> str:

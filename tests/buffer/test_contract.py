@@ -135,6 +135,21 @@ def test_malformed_entries_raise(backend):
     assert len(buf) == 0
 
 
+@pytest.mark.parametrize("field, value", [("version", 3.0), ("version", True), ("text", 5), ("created_at", "now"),
+                                          ("token_ids", "12"), ("sample_id", 7)])
+def test_an_entry_that_could_not_be_read_back_is_refused_and_the_namespace_stays_readable(backend, field, value):
+    """A review: `offer` stored an entry `from_json` refuses (a float version), and from then on every
+    `get_many` and `items` of its namespace raised, the iteration-start read and the checkpoint's
+    snapshot included. `offer` now checks the same types as the read."""
+    buf = backend.make()
+    assert buf.offer(entry(sample_id="good", reward=2.0))
+    bad = entry(sample_id="bad", reward=2.0)
+    setattr(bad, field, value)
+    with pytest.raises(ValueError, match=field):
+        buf.offer(bad)
+    assert [sid for sid, _ in buf.items()] == ["good"] and set(buf.get_many(["good", "bad"])) == {"good"}
+
+
 ROUNDS = 40
 
 
