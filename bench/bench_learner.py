@@ -85,18 +85,6 @@ def bare_batches(groups, pad_id: int, device) -> tuple[list, list]:
     return padded, [collate_group(g.prompt_ids, g.responses, pad_id).to(device) for g in groups]
 
 
-def pass_precision(compute_dtype: str, device):
-    """The learner's pass precision (`Learner._logprobs`) for the bare passes too: bfloat16 autocast
-    or nothing, so a job run with `optim.compute_dtype=bfloat16` is compared with bfloat16 passes."""
-    import contextlib
-
-    import torch
-
-    if compute_dtype == "float32":
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
-
-
 def bare_forward_backward(model, batches) -> None:
     """Next-token cross-entropy over the same right-padded batches as the learner, then backward; no step."""
     import torch.nn.functional as F
@@ -173,6 +161,7 @@ def real_run(job) -> dict:
 def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict:
     """Learner (ref + update, old log-probs from its first pass) vs bare forward+backward on the same
     groups, alternating, medians."""
+    from learner.learner import pass_precision
     from learner.model import load_policy
     from qsgrpo.local import build_learner
 
@@ -189,7 +178,7 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
     padded, once_batches = bare_batches(groups, pad_id, learner.device)
     passes = range(job.optim.updates_per_iteration)  # as many passes as the update's steps
 
-    def bare(fn, batches) -> None:
+    def bare(fn, batches) -> None:  # in the learner's precision, so bfloat16 is compared with bfloat16
         with pass_precision(job.optim.compute_dtype, learner.device):
             for _ in passes:
                 fn(bare_model, batches)

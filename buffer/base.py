@@ -63,18 +63,17 @@ class BufferEntry:
             raise ValueError("token_ids must be ints")
 
 
-_FIELD_TYPES = (("sample_id", str), ("text", str), ("token_ids", (list, tuple)), ("reward", (int, float)),
-                ("version", int), ("created_at", (int, float)))
+_FIELD_TYPES = (("sample_id", str, "str"), ("text", str, "str"), ("token_ids", (list, tuple), "a list"),
+                ("reward", (int, float), "a number"), ("version", int, "int"), ("created_at", (int, float), "a number"))
 
 
 def _check_types(values: dict) -> None:
     """ValueError naming the first field of `values` (a BufferEntry's) whose value is not of its
     type; a bool is no number here."""
-    for name, kind in _FIELD_TYPES:
+    for name, kind, described in _FIELD_TYPES:
         value = values[name]
         if not isinstance(value, kind) or isinstance(value, bool):
-            raise ValueError(f"BufferEntry {values['sample_id']!r:.80}: {name} is {value!r:.80}, "
-                             f"not {getattr(kind, '__name__', 'a number' if name != 'token_ids' else 'a list')}")
+            raise ValueError(f"BufferEntry {values['sample_id']!r:.80}: {name} is {value!r:.80}, not {described}")
 
 
 def check_namespace(namespace: str) -> str:

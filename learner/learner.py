@@ -43,6 +43,7 @@ The learner knows nothing about engines, buffers, search or rewards beyond the n
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import random
@@ -82,6 +83,14 @@ class TrainGroup:
             raise ValueError(f"{len(self.responses)} responses but {len(self.rewards)} rewards")
         if any(len(r) == 0 for r in self.responses):
             raise ValueError("every response needs at least one token")
+
+
+def pass_precision(compute_dtype: str, device: torch.device):
+    """The context a teacher-forced pass runs in: nothing for float32, bfloat16 autocast otherwise
+    (the weights and AdamW stay float32)."""
+    if compute_dtype == "float32":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 @dataclass
@@ -170,10 +179,8 @@ class Learner:
         return batch.to(self.device)
 
     def _logprobs(self, model: torch.nn.Module, batch: Batch | GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """One teacher-forced pass, in `compute_dtype` (bfloat16: autocast; the log-softmax is float32)."""
-        if self.settings.compute_dtype == "float32":
-            return teacher_forced_pass(model, batch)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16):
+        """One teacher-forced pass, in `compute_dtype` (`pass_precision`; the log-softmax is float32)."""
+        with pass_precision(self.settings.compute_dtype, self.device):
             return teacher_forced_pass(model, batch)
 
     def _batches(self, groups: Sequence[TrainGroup], keep: bool) -> list[Batch | GroupBatch]:

@@ -344,7 +344,7 @@ class RolloutActor:
         if weights and self.worker.version != version:
             log.warning("rollout actor holds version %d, not %d (restarted since the push): loading it",
                         self.worker.version, version)
-            self.worker.load_weights(from_wire(ray.get(weights[0])), version)
+            self.load_weights(ray.get(weights[0]), version)
         seed_everything(shard_seed(self.seed, version, [s.sample_id for s in samples]))
         before = self.worker.engine.stats().generated_tokens
         groups, stats = self.worker.rollout(samples, version, cached)

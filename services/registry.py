@@ -302,7 +302,7 @@ class JobRegistry:
         entry = {"step": step, **jsonable(metrics)}
 
         def write() -> None:
-            later = [k for k in self._client.hkeys(f"{key}:metrics") if int(_text(k)) > step] if drop_later else []
+            later = self._steps_after(key, step) if drop_later else []
             pipe = self._client.pipeline(transaction=True)
             if later:
                 pipe.hdel(f"{key}:metrics", *later)
@@ -319,7 +319,7 @@ class JobRegistry:
         key = self._job_key(job_id)
 
         def write() -> None:
-            later = [k for k in self._client.hkeys(f"{key}:metrics") if int(_text(k)) > step]
+            later = self._steps_after(key, step)
             kept = self._client.hget(f"{key}:metrics", str(step)) if step > 0 else None
             pipe = self._client.pipeline(transaction=True)
             if later:
@@ -329,6 +329,10 @@ class JobRegistry:
             pipe.execute()
 
         self._call(write)
+
+    def _steps_after(self, key: str, step: int) -> list[bytes]:
+        """The fields of job hash `key`'s series whose step is after `step`."""
+        return [k for k in self._client.hkeys(f"{key}:metrics") if int(_text(k)) > step]
 
     def metrics(self, job_id: str) -> list[dict[str, Any]]:
         """The per-iteration series, ordered by step."""

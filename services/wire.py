@@ -5,8 +5,8 @@ each receiving actor deserialises its own private replica. numpy arrays instead 
 and reach every actor on the node as zero-copy, read-only views of the shared object store
 (`bench/bench_weight_push.py` measures both). So the Ray backend sends `WireWeights`: each tensor's
 bytes as a numpy array, plus the torch dtype where numpy has no equal one (bfloat16, the float8
-types and packed float4 travel as same-width integer views). The engine's weight load copies the tensors into its
-own parameters, which is the only copy a receiver makes.
+types and packed float4 travel as same-width integer views). The engine's weight load copies the
+tensors into its own parameters, which is the only copy a receiver makes.
 
     wire = to_wire(state_dict)        # learner side: no copy for CPU tensors (detach + numpy view)
     state_dict = from_wire(wire)      # actor side: torch views of the arrays, no copy
