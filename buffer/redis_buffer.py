@@ -13,12 +13,15 @@ Connection errors and timeouts (including a Redis that is restarting or still lo
 are retried with bounded exponential backoff; redis-py reconnects on the next attempt, so a
 restarted server is picked up transparently. redis-py's own retry is switched off so that this
 one bounded policy is the only one. An `offer` whose reply was lost to a connection error may have
-been applied: on the retry, finding exactly our JSON stored counts as success.
+been applied: each call carries a fresh token, and the script that stores an entry also marks its
+token (`<key>:offer:<token>`, expiring after `OFFER_TOKEN_TTL_S`), so a retry of an applied call
+answers True even if a higher reward has replaced the entry since.
 Durability across Redis restarts comes from the server's AOF (deployment: `appendonly yes`).
 """
 from __future__ import annotations
 
 import time
+import uuid
 from typing import Callable, Iterable, TypeVar
 
 import redis
@@ -47,8 +50,16 @@ def call_with_backoff(op: Callable[[int], T], retries: int, backoff_s: float, ma
             delay = min(2 * delay, max_backoff_s)
     raise AssertionError("unreachable")
 
-# KEYS[1] = namespace hash; ARGV = sample_id, reward, threshold, entry JSON. Returns 1 iff stored.
+# An offer's token outlives every retry of it: (retries + 1) socket timeouts plus the backoffs.
+OFFER_TOKEN_TTL_S = 3600
+
+# KEYS[1] = namespace hash, KEYS[2] = this call's token key; ARGV = sample_id, reward, threshold,
+# entry JSON, token TTL in seconds. Returns 1 iff this call stored the entry, now or on an earlier
+# attempt whose reply was lost.
 _OFFER_LUA = """
+if redis.call('EXISTS', KEYS[2]) == 1 then
+  return 1
+end
 local reward = tonumber(ARGV[2])
 local threshold = tonumber(ARGV[3])
 if reward == nil or reward ~= reward or threshold == nil or reward < threshold then
@@ -65,6 +76,7 @@ if current then
   end
 end
 redis.call('HSET', KEYS[1], ARGV[1], ARGV[4])
+redis.call('SET', KEYS[2], '1', 'EX', tonumber(ARGV[5]))
 return 1
 """
 
@@ -139,18 +151,10 @@ class RedisBuffer(HighQualityBuffer):
         if not self.accepts(entry.reward):
             return False
         entry.validate()
-        raw = entry.to_json()
-        args = [entry.sample_id, repr(float(entry.reward)), repr(self.threshold), raw]
-
-        def attempt(n: int) -> bool:
-            stored = bool(self._offer_script(keys=[self._key], args=args))
-            if stored or n == 0:
-                return stored
-            # A retry: an earlier attempt may have written before its reply was lost.
-            current = self._client.hget(self._key, entry.sample_id)
-            return current is not None and _text(current) == raw
-
-        return self._call(attempt)
+        keys = [self._key, f"{self._key}:offer:{uuid.uuid4().hex}"]
+        args = [entry.sample_id, repr(float(entry.reward)), repr(self.threshold), entry.to_json(),
+                OFFER_TOKEN_TTL_S]
+        return self._call(lambda _: bool(self._offer_script(keys=keys, args=args)))
 
     def items(self) -> list[tuple[str, BufferEntry]]:
         raws = self._call(lambda _: dict(self._client.hscan_iter(self._key, count=500)))

@@ -295,6 +295,67 @@ def test_redis_retries_are_bounded(redis_launcher):
     assert 0.05 + 0.1 + 0.1 <= elapsed < 3.0  # three sleeps, then the error surfaces
 
 
+class LosesReplies:
+    """The offer script of a RedisBuffer, with chosen replies lost after Redis has run the script
+    (`after` = True) or before it reaches Redis (False); `meanwhile` runs where the reply is lost."""
+
+    def __init__(self, script, plan, meanwhile=lambda: None):
+        self.script, self.plan, self.meanwhile, self.calls = script, list(plan), meanwhile, 0
+
+    def __call__(self, keys, args):
+        self.calls += 1
+        after = self.plan.pop(0) if self.plan else None
+        if after is False:
+            raise redis_errors().ConnectionError("lost on the way")
+        reply = self.script(keys=keys, args=args)
+        if after:
+            self.meanwhile()
+            raise redis_errors().ConnectionError("reply lost")
+        return reply
+
+
+def redis_errors():
+    import redis
+
+    return redis.exceptions
+
+
+def test_redis_offer_whose_reply_was_lost_reports_what_it_did(redis_server):
+    """A retried offer answers for the call, not for what is stored by then: it reports True if an
+    earlier attempt stored it, even once a higher reward has replaced it, and False if none did."""
+    import redis
+
+    from buffer.redis_buffer import OFFER_TOKEN_TTL_S, RedisBuffer
+
+    ns = f"lost-{uuid.uuid4().hex[:8]}"
+    buf = RedisBuffer.from_url(redis_server, ns, DELTA, backoff_s=0.01)
+    rival = RedisBuffer.from_url(redis_server, ns, DELTA)
+    try:
+        script = buf._offer_script
+        beaten = LosesReplies(script, [True], meanwhile=lambda: rival.offer(entry("s", 2.5, "rival")))
+        buf._offer_script = beaten
+        assert buf.offer(entry("s", 2.0, "ours")) is True and beaten.calls == 2
+        assert buf.get("s").text == "rival"
+
+        buf._offer_script = LosesReplies(script, [True, True])  # two lost replies, then the answer
+        assert buf.offer(entry("t", 2.0, "twice")) is True and buf.get("t").text == "twice"
+
+        buf._offer_script = LosesReplies(script, [False])  # never ran: the retry stores it
+        assert buf.offer(entry("u", 2.0, "late")) is True and buf.get("u").text == "late"
+
+        buf._offer_script = LosesReplies(script, [True])  # ran and stored nothing: still False
+        assert buf.offer(entry("s", 2.2, "below the rival")) is False and buf.get("s").text == "rival"
+
+        tokens = [k for k in redis.Redis.from_url(redis_server).scan_iter(f"{buf.key}:offer:*")]
+        assert len(tokens) == 4  # one per call that stored (three here, one the rival's), each expiring
+        assert all(0 < redis.Redis.from_url(redis_server).ttl(k) <= OFFER_TOKEN_TTL_S for k in tokens)
+        assert {i for i, _ in buf.items()} == {"s", "t", "u"}  # the tokens are not entries
+    finally:
+        buf.clear()
+        buf.close()
+        rival.close()
+
+
 @pytest.mark.parametrize("field, value", [
     ("token_ids", None), ("token_ids", "12"), ("token_ids", [1.7]), ("token_ids", [True]),
     ("version", None), ("version", 1.0), ("version", True), ("reward", "2.1"), ("reward", None),
