@@ -292,7 +292,8 @@ def submission_id(record: JobRecord, attempt: int) -> str:
 class JobService:
     """The job lifecycle over a registry and a launcher; see the module docstring."""
 
-    def __init__(self, registry: JobRegistry, launcher: Launcher, queued_grace_s: float = 120.0):
+    def __init__(self, registry: JobRegistry, launcher: Launcher,
+                 queued_grace_s: float = Settings.model_fields["queued_grace_s"].default):
         self.registry = registry
         self.launcher = launcher
         self.queued_grace_s = queued_grace_s
