@@ -16,7 +16,9 @@ Contracts and settled points:
   after each simulation is |Omega_mcts| > G (this multiset count) and max r >= delta_hq (SPEC 3).
 - A sample's search ends at K simulations, at early stop, or when its tree is exhausted; ended
   samples drop out of later batches.
-- `max_tokens` bounds the whole response: a node's suffix gets what its units left (at least 1).
+- `max_tokens` bounds the whole response: a node's suffix gets what its units left. A child whose
+  units already fill `max_tokens` (a suffix cut off right at `</think_step>`) is a leaf: marked
+  expanded when it is made, so selection never spends a simulation on a node with no token left.
 - Stats: `cached_prefix_tokens` sums `Completion.cached_tokens`; `prefix_tokens` sums the length of
   the prefix each completion continued, as the engine counted it (`Completion.prompt_tokens`: a VLM
   prompt's frames expand, and the cached count is of the expanded prompt), so their ratio is the
@@ -139,13 +141,18 @@ class _Search:
 
     def request(self, node: Node) -> SampleRequest:
         c = self.config
-        budget = max(1, c.max_tokens - len(node.unit_ids))
+        budget = c.max_tokens - len(node.unit_ids)
+        if budget < 1:  # `absorb` closes such nodes, so selection cannot return one
+            raise AssertionError(f"node with {len(node.unit_ids)} tokens of units selected, max_tokens={c.max_tokens}")
         return SampleRequest(prefix_ids=node.prefix_ids, n=c.b, max_tokens=budget,
                              temperature=c.temperature, top_p=c.top_p, images=self.task.images)
 
     def absorb(self, node: Node, completions: Sequence[Completion]) -> None:
         """Expansion bookkeeping, scoring and backpropagation of one simulation."""
         edges = self.tree.expand(node, completions)
+        for edge in edges:
+            if edge is not None and len(edge.child.unit_ids) >= self.config.max_tokens:
+                edge.child.expanded = True  # no token left for a suffix (module docstring)
         for completion, edge in zip(completions, edges):
             text = node.unit_text + completion.text
             response = make_response(node.unit_ids, node.unit_logprobs, node.unit_text, completion,

@@ -157,6 +157,21 @@ def test_every_unit_search_samples_under_the_chain_of_a_good_response():
     assert res.stats.nodes == 6 and res.stats.simulations == 3
 
 
+def test_a_child_whose_units_fill_max_tokens_is_a_leaf_never_sampled():
+    """A root suffix cut off by max_tokens right at `</think_step>` makes a child with no token
+    left: it must not be selected, which asked the engine for a one-token suffix past the limit
+    and spent a simulation on responses of max_tokens + 1 tokens (found by review)."""
+    full = unit(11, 12, 13, 14, 15)
+    script = {P: [s(full), s(A, terminal(50))], P + tuple(A): [s(terminal(52))] * 2,
+              P + tuple(full): [s([20])] * 2}
+    engine = ScriptedEngine(script)
+    (result,) = search_many(engine, [task()], config(b=2, k=3, max_tokens=len(full)))
+    asked = [(r.prefix_ids, r.max_tokens) for call in engine.sample_calls for r in call]
+    assert asked == [(P, 7), (P + tuple(A), 7 - len(A))]  # the full child is never asked for
+    assert result.stats.simulations == 2 and result.stats.exhausted
+    assert sorted(r.reward for r in result.omega_mcts) == [0.0, 0.9, 0.9, 1.0]
+
+
 def test_config_validation():
     with pytest.raises(ValueError):
         config(prior="uniform")
