@@ -122,8 +122,11 @@ def _error(status: int) -> Callable:
 
 
 def json_safe(value: Any, depth: int = 0) -> Any:
-    """`value` with every string UTF-8-encodable and cut to `MAX_ECHO_CHARS`, every float finite, and
-    dicts and lists nested deeper than `MAX_ECHO_DEPTH` replaced by "..."; other types pass as they are."""
+    """`value` with every string UTF-8-encodable and cut to `MAX_ECHO_CHARS` (bytes, a body of another
+    content type, decoded with escapes first), every float finite, and dicts and lists nested deeper
+    than `MAX_ECHO_DEPTH` replaced by "..."; other types pass as they are."""
+    if isinstance(value, (bytes, bytearray)):
+        value = bytes(value[:4 * MAX_ECHO_CHARS]).decode("utf-8", "backslashreplace")
     if isinstance(value, str):
         text = value.encode("utf-8", "backslashreplace").decode("utf-8")
         return text if len(text) <= MAX_ECHO_CHARS else text[:MAX_ECHO_CHARS] + "..."

@@ -63,6 +63,23 @@ def test_invalid_json_and_wrong_top_level_type_are_422(live):
     assert _locs(listed) == [("body",)]
 
 
+def test_a_body_of_another_content_type_is_422_whatever_its_bytes(live):
+    """FastAPI hands validation the raw bytes of a non-JSON body; bytes that are not UTF-8 made the
+    error's echo a 500 (found by review). They are echoed with escapes, cut like any string."""
+    from services.app import MAX_ECHO_CHARS
+
+    with live.client() as client:
+        for kind, body in (("text/plain", b"\xff\xfe\x00abc"), ("application/octet-stream", b"\x80"),
+                           ("application/x-www-form-urlencoded", b"a=\xff"), ("text/plain", b"\xff" * 70000)):
+            reply = client.post("/jobs", content=body, headers={"Content-Type": kind})
+            assert reply.status_code in (413, 422), (kind, body[:8], reply.status_code)
+            if reply.status_code == 422:
+                [error] = _errors(reply)
+                assert isinstance(error["input"], str) and len(error["input"]) <= MAX_ECHO_CHARS + 3
+        assert _errors(client.post("/jobs", content=b"\xff\xfe", headers={"Content-Type": "text/plain"}))[0][
+            "input"] == "\\xff\\xfe"
+
+
 def test_deeply_nested_bodies_are_422_with_their_echo_cut(live):
     with live.client() as client:
         for field, depth in (("foo", 600), ("search", 900)):  # 1-2 KB; each a 500 before
