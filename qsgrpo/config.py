@@ -7,6 +7,7 @@ Paths are plain strings here; the service resolves them inside its data root.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Literal
 
@@ -25,6 +26,21 @@ class PolicyConfig(_Section):
     preset: Literal["tiny", "default"] = Field("default", description="Toy policy preset built when model_path is unset.")
     model_path: str | None = Field(None, description="Directory of an HF-format SFT policy; unset builds the toy policy.")
     cache_dir: str = Field(".cache/policy", description="Where the toy policy is built and reused.")
+
+    def foreign_build_dir(self) -> Path | None:
+        """`<cache_dir>/<preset>` when the toy policy is to be built there and something other than a
+        toy build is in its place (no `manifest.json` holding a `config_hash`): a build replaces what
+        it finds there, so the job must refuse it rather than delete, say, another run's out_dir."""
+        if self.model_path is not None:
+            return None
+        root = Path(self.cache_dir) / self.preset
+        if not root.exists() and not root.is_symlink():
+            return None
+        try:
+            manifest = json.loads((root / "manifest.json").read_text())
+        except (OSError, ValueError):
+            return root
+        return None if isinstance(manifest, dict) and "config_hash" in manifest else root
 
 
 class DataConfig(_Section):

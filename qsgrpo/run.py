@@ -44,6 +44,9 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
         return Path(job.policy.model_path), None, None
     from policy.build import build
 
+    if (foreign := job.policy.foreign_build_dir()) is not None:
+        raise ValueError(f"policy.cache_dir: {foreign} holds something other than a toy policy build, which "
+                         f"building {job.policy.preset!r} there would delete; name another cache_dir")
     built = build(job.policy.preset, job.policy.cache_dir, progress=progress)
     return built.model_dir, built.splits["train"].parent, built.manifest
 

@@ -18,6 +18,10 @@ the route can answer 422 naming the field. Rules:
   out_dir to one job only and refuses one inside or around another job's, written yet or not (a
   job in `D` clears `D/checkpoints`, which may be another job's out_dir: `registry.OutDirTaken`,
   which also settles two submissions at once): both are 422s naming `out_dir`.
+- `policy.cache_dir`: where the toy policy is to be built (no `policy.model_path`), its
+  `<cache_dir>/<preset>` must be a toy build or not exist (`PolicyConfig.foreign_build_dir`): a
+  build deletes what it finds there before moving itself in, which was once another job's out_dir
+  (found by review). The driver refuses it too, for a directory made after submission.
 - `buffer.url` may not be chosen by the body: a job's Redis buffer uses the service's own Redis
   (the driver fills it in from its settings), so a body cannot make the service dial elsewhere.
 - `buffer.backend` left unset becomes `redis`: a service job's buffer lives in the service's Redis
@@ -27,6 +31,9 @@ the route can answer 422 naming the field. Rules:
 - every number must be finite: `JobConfig` refuses `Infinity`/`NaN` itself (`allow_inf_nan=False`
   on every section, since they once failed to encode for the registry: a 500 found by
   tests/reliability/test_api_fuzz.py); the dumped config is checked again here, naming the field.
+A path that exists already must be of its field's kind (`wrong_kind`): `out_dir` and `cache_dir` a
+directory, `model_path` a directory with a `config.json`, `hard_split` a file (so `""`, the data
+root, is none of the last two); one not there yet is left to the driver, which fails it by name.
 Reward names are checked by `JobConfig` itself (only registered rewards validate).
 """
 from __future__ import annotations
@@ -126,6 +133,20 @@ def nonfinite_numbers(data: Any, loc: tuple[str, ...] = ()) -> Iterator[tuple[tu
             yield from nonfinite_numbers(value, (*loc, str(i)))
 
 
+def wrong_kind(loc: tuple[str, ...], path: Path) -> tuple[str, str] | None:
+    """(error type, message) when a path that exists already is not what its field needs (the
+    driver would fail on it), else None. A path not there yet is left for the driver to report."""
+    if not path.exists():
+        return None
+    if loc in (("out_dir",), ("policy", "cache_dir")) and not path.is_dir():
+        return f"{loc[-1]}_not_a_directory", f"{path} exists and is not a directory"
+    if loc == ("policy", "model_path") and not (path / "config.json").is_file():
+        return "model_path_not_a_model", f"{path} is not a model directory (it holds no config.json)"
+    if loc == ("data", "hard_split") and not path.is_file():
+        return "hard_split_not_a_file", f"{path} is not a file of samples"
+    return None
+
+
 def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple[JobConfig, list[dict]]:
     """(config with absolute confined paths, []) or (config, errors naming each bad field)."""
     root = data_root.resolve()
@@ -150,6 +171,8 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
             errors.append(_error(loc, problem[1], problem[0], value))
         elif resolved is None:
             errors.append(_error(loc, f"path must lie inside the data root {root}", "path_outside_data_root", value))
+        elif (kind := wrong_kind(loc, resolved)) is not None:
+            errors.append(_error(loc, kind[1], kind[0], value))
         elif loc == ("out_dir",) and not own_out_dir(root, resolved, job_id):
             errors.append(_error(loc, f"out_dir may not be the data root, {root / 'jobs'} or another job's directory "
                                       "there (a new job clears its out_dir's checkpoints)", "out_dir_not_own", value))
@@ -159,6 +182,10 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
                                       "another out_dir", "out_dir_holds_a_run", value))
         else:
             parent[loc[-1]] = str(resolved)
+    if not errors and (foreign := JobConfig.model_validate(data).policy.foreign_build_dir()) is not None:
+        errors.append(_error(("policy", "cache_dir"), f"{foreign} holds something other than a toy policy build, "
+                             "which the job's build would delete: name another cache_dir", "cache_dir_not_a_build",
+                             config.policy.cache_dir))
     if "url" in config.buffer.model_fields_set and config.buffer.url != BufferConfig().url:
         errors.append(_error(("buffer", "url"), "the service's jobs use the service's Redis; leave buffer.url unset",
                              "buffer_url_not_allowed", config.buffer.url))

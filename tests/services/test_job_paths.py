@@ -81,3 +81,67 @@ def test_out_dir_may_not_be_or_lie_inside_a_directory_that_holds_a_run(tmp_path)
         ("out_dir_holds_a_run", True)]
     (root / "runs" / "d" / "checkpoints").mkdir(parents=True)  # an empty one clears nothing
     assert confine_job_config(JobConfig(out_dir="runs/d"), root, "mine12345678")[1] == []
+
+
+def test_a_cache_dir_whose_build_would_delete_something_else_is_refused(tmp_path):
+    """The toy build replaces `<cache_dir>/<preset>`: a cache_dir that is the parent of another
+    run's out_dir named like the preset would have deleted its checkpoints (found by review)."""
+    root = tmp_path / "data"
+    (root / "runs" / "tiny" / "checkpoints").mkdir(parents=True)
+    body = {"policy": {"preset": "tiny", "cache_dir": "runs"}}
+    _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
+    assert [(e["loc"], e["type"]) for e in errors] == [(["body", "policy", "cache_dir"], "cache_dir_not_a_build")]
+    assert "runs/tiny" in errors[0]["msg"]
+    (root / "runs" / "tiny" / "manifest.json").write_text('{"config_hash": "abc"}')  # a toy build: reused or rebuilt
+    assert confine_job_config(JobConfig.model_validate(body), root, "x")[1] == []
+    (root / "runs" / "tiny" / "manifest.json").write_text("{}")  # a manifest of something else
+    assert confine_job_config(JobConfig.model_validate(body), root, "x")[1][0]["type"] == "cache_dir_not_a_build"
+    own_model = {**body, "policy": {**body["policy"], "model_path": "runs/tiny"}}  # nothing is built then
+    (root / "runs" / "tiny" / "config.json").write_text("{}")
+    assert confine_job_config(JobConfig.model_validate({**own_model, "data": {"hard_split": "h.jsonl"}}),
+                              root, "x")[1] == []
+
+
+def test_the_driver_refuses_to_build_over_something_else(tmp_path, monkeypatch):
+    """A directory made after submission is refused where the build would run, before it deletes."""
+    import pytest
+
+    import policy.build
+    from qsgrpo.run import prepare_policy
+
+    def no_sft(preset, tmp, progress):  # the SFT is not what is tested; a build that got this far deletes
+        raise AssertionError("the build started")
+
+    monkeypatch.setattr(policy.build, "_build_into", no_sft)
+
+    victim = tmp_path / "tiny"
+    (victim / "checkpoints").mkdir(parents=True)
+    (victim / "checkpoints" / "model.safetensors").write_text("weights")
+    job = JobConfig.model_validate({"policy": {"preset": "tiny", "cache_dir": str(tmp_path)}})
+    with pytest.raises(ValueError, match="policy.cache_dir"):
+        prepare_policy(job)
+    assert (victim / "checkpoints" / "model.safetensors").read_text() == "weights"
+
+
+def test_a_path_that_exists_must_be_of_its_fields_kind(tmp_path):
+    """out_dir a file, model_path or hard_split naming the data root (`""`) were accepted and failed
+    the driver (found by review): 422s naming the field. Paths not there yet are the driver's."""
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "notes.txt").write_text("x")
+    (root / "model").mkdir()
+    cases = [({"out_dir": "notes.txt"}, ["body", "out_dir"], "out_dir_not_a_directory"),
+             ({"policy": {"cache_dir": "notes.txt"}}, ["body", "policy", "cache_dir"], "cache_dir_not_a_directory"),
+             ({"policy": {"model_path": ""}, "data": {"hard_split": "notes.txt"}},
+              ["body", "policy", "model_path"], "model_path_not_a_model"),
+             ({"policy": {"model_path": "model"}, "data": {"hard_split": "notes.txt"}},
+              ["body", "policy", "model_path"], "model_path_not_a_model"),
+             ({"data": {"hard_split": ""}}, ["body", "data", "hard_split"], "hard_split_not_a_file")]
+    for body, loc, kind in cases:
+        _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
+        assert [(e["loc"], e["type"]) for e in errors] == [(loc, kind)], body
+    (root / "model" / "config.json").write_text("{}")
+    fine = {"policy": {"model_path": "model"}, "data": {"hard_split": "notes.txt"}}
+    assert confine_job_config(JobConfig.model_validate(fine), root, "x")[1] == []
+    later = {"out_dir": "new/run", "policy": {"model_path": "models/later"}, "data": {"hard_split": "later.jsonl"}}
+    assert confine_job_config(JobConfig.model_validate(later), root, "x")[1] == []
