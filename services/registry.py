@@ -29,6 +29,7 @@ The registry knows nothing about Ray, HTTP or training.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 import uuid
@@ -40,6 +41,8 @@ from redis.backoff import NoBackoff
 from redis.retry import Retry
 
 from buffer.redis_buffer import call_with_backoff  # one retry policy for every Redis client
+
+log = logging.getLogger(__name__)
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 ACTIVE_STATES: frozenset[str] = frozenset({"queued", "running"})
@@ -267,7 +270,15 @@ class JobRegistry:
                 pipe.hgetall(self._job_key(_text(job_id)))
             return pipe.execute()
 
-        return [self._decode(raw) for raw in self._call(read) if raw]
+        records = []
+        for job_id, raw in zip(ids, self._call(read)):
+            if not raw:
+                continue
+            try:
+                records.append(self._decode(raw))
+            except ValueError as exc:  # one unreadable record must not hide every other job
+                log.warning("job record %s is unreadable, left out of the list: %s", _text(job_id), exc)
+        return records
 
     def transition(self, job_id: str, from_states: Iterable[str], to_state: JobState, *,
                    where: dict[str, Any] | None = None, **fields: Any) -> bool:
@@ -302,6 +313,7 @@ class JobRegistry:
         entry = {"step": step, **jsonable(metrics)}
 
         def write() -> None:
+            self._require(key, job_id)
             later = self._steps_after(key, step) if drop_later else []
             pipe = self._client.pipeline(transaction=True)
             if later:
@@ -319,6 +331,7 @@ class JobRegistry:
         key = self._job_key(job_id)
 
         def write() -> None:
+            self._require(key, job_id)
             later = self._steps_after(key, step)
             kept = self._client.hget(f"{key}:metrics", str(step)) if step > 0 else None
             pipe = self._client.pipeline(transaction=True)
@@ -329,6 +342,12 @@ class JobRegistry:
             pipe.execute()
 
         self._call(write)
+
+    def _require(self, key: str, job_id: str) -> None:
+        """JobNotFound unless the job's hash exists: a driver's write to a job removed meanwhile must
+        not leave a record of only its step and metrics, which no read can decode."""
+        if not self._client.exists(key):
+            raise JobNotFound(job_id)
 
     def _steps_after(self, key: str, step: int) -> list[bytes]:
         """The fields of job hash `key`'s series whose step is after `step`."""

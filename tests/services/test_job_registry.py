@@ -100,6 +100,22 @@ def test_iteration_metrics_form_an_ordered_series_and_replays_overwrite(registry
     assert [e["step"] for e in registry.metrics(job.id)] == [1, 2] and registry.metrics(job.id)[1]["reward_mean"] == 0.3
 
 
+def test_a_job_removed_while_its_driver_writes_gets_no_partial_record_and_the_list_survives_one(
+        registry, redis_server):
+    """Found by review: a driver's iteration for a job whose hash was removed re-created the hash with
+    only step and metrics, which no read decodes, and every GET /jobs then failed with a 500."""
+    kept, removed, odd = _job(registry, "kept"), _job(registry, "removed"), _job(registry, "odd")
+    store = redis.Redis.from_url(redis_server)
+    store.delete(f"{registry._prefix}:job:{removed.id}")
+    for write in (lambda: registry.record_iteration(removed.id, 1, {"reward": 1.0}),
+                  lambda: registry.drop_steps_after(removed.id, 0)):
+        with pytest.raises(JobNotFound):
+            write()
+    assert not store.exists(f"{registry._prefix}:job:{removed.id}")
+    store.hset(f"{registry._prefix}:job:{odd.id}", "state", json.dumps("no such state"))  # written by hand
+    assert [r.id for r in registry.list()] == [kept.id]  # the unreadable one is left out, and logged
+
+
 def test_cancel_flag(registry):
     job = _job(registry)
     assert registry.cancel_requested(job.id) is False
