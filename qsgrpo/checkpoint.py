@@ -26,6 +26,22 @@ from learner.model import save_policy
 BUFFER_FILE = "buffer.jsonl"
 
 
+def write_atomic(path: str | Path, text: str) -> None:
+    """Replace `path` with `text` so that a crash or a full disk leaves the old file or the new one,
+    never a cut one: written beside it, flushed to disk, then renamed over it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(tmp, "w") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def checkpoint_dir(out_dir: str | Path) -> Path:
     return Path(out_dir) / "checkpoints"
 
@@ -45,8 +61,7 @@ def save_checkpoint(out_dir: str | Path, step: int, learner, tokenizer, extra: d
         (tmp / BUFFER_FILE).write_text("".join(e.to_json() + "\n" for e in buffer_entries))
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
-    (root / "latest.tmp").write_text(final.name)
-    os.replace(root / "latest.tmp", root / "latest")
+    write_atomic(root / "latest", final.name)
     return final
 
 

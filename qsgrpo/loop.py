@@ -22,7 +22,7 @@ from typing import Callable, Protocol, Sequence
 from actor.groups import Group
 from buffer.base import HighQualityBuffer
 from driving.schema import Sample
-from qsgrpo.checkpoint import latest_checkpoint, load_buffer_entries, load_checkpoint, save_checkpoint
+from qsgrpo.checkpoint import latest_checkpoint, load_buffer_entries, load_checkpoint, save_checkpoint, write_atomic
 from qsgrpo.config import JobConfig
 from qsgrpo.metrics import group_metrics
 
@@ -150,4 +150,4 @@ def drop_metrics_after(out_dir: str | Path, step: int) -> None:
                 kept.append(row)
         except (ValueError, KeyError, TypeError):
             log.warning("dropping a metrics row that does not parse: %.80r", row)
-    metrics_path.write_text("".join(r + "\n" for r in kept))
+    write_atomic(metrics_path, "".join(r + "\n" for r in kept))  # a crash here keeps every row

@@ -23,6 +23,7 @@ import torch
 
 from driving.datasets import load_jsonl, write_jsonl
 from driving.schema import Sample
+from qsgrpo.checkpoint import write_atomic
 from qsgrpo.config import JobConfig
 from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine
 from qsgrpo.loop import resume_step, train
@@ -305,7 +306,7 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         for stale in ("metrics.jsonl", "summary.json", "hard_test_ids.json"):
             (out / stale).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(saved_config_json(job))
+    write_atomic(out / "config.json", saved_config_json(job))  # a cut config.json would block every resume
 
     p = prepare_job(job, progress)
     try:
