@@ -215,9 +215,14 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
     summary, records = evaluate_samples(engine, tokenizer, held_out, job.benchmark)
     out = Path(job.out_dir)
     ids_file = out / "hard_test_ids.json"
-    if not ids_file.exists():  # the hard held-out set is fixed by the SFT policy's first evaluation
+    if not ids_file.exists() and tag == "before":  # the hard held-out set is fixed by the SFT policy's evaluation
         ids_file.write_text(json.dumps(sorted(_hard_ids(job, records))))
-    hard = set(json.loads(ids_file.read_text()))
+    if ids_file.exists():
+        hard = set(json.loads(ids_file.read_text()))
+    else:  # `evaluate` turned on at a resume: the SFT policy was never evaluated, so its hard set is unknown
+        log.warning("no hard held-out set: the run did not evaluate its SFT policy (evaluate was off when it "
+                    "started), so %s reports the held-out set only", f"eval_{tag}.json")
+        hard = set()
     hard_records = [r for r in records if r["sample_id"] in hard]
     result = {"held_out": summary, "held_out_hard": summarize(hard_records) if hard_records else {}}
     (out / f"eval_{tag}.json").write_text(json.dumps(result, indent=2))
@@ -225,10 +230,12 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
 
 
 # What a resume may change: how many iterations the run has in all, upwards only (the learning-rate
-# schedule then runs to the new end, `Learner.load_state`), whether and on what it evaluates, and where its
-# processes, learner (a checkpoint holds CPU tensors whatever the device) and buffer live.
-# Everything else would train differently after the resume than before.
-RESUMABLE_CHANGES = ("iterations", "evaluate", "eval_samples", "buffer.url", "ray.", "optim.device")
+# schedule then runs to the new end, `Learner.load_state`), whether it evaluates (not on what:
+# `eval_samples` fixes the held-out set that the before and after evaluations compare, and the hard
+# ids among it), and where its processes, learner (a checkpoint holds CPU tensors whatever the
+# device) and buffer live (a `buffer.url` naming another server is logged: the entries found so far
+# are where the old one keeps them). Everything else would train differently after the resume.
+RESUMABLE_CHANGES = ("iterations", "evaluate", "buffer.url", "ray.", "optim.device")
 
 
 def without_password(url: str) -> str:
@@ -278,6 +285,9 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     # `--set iterations=N` gets the default instead, and is refused here rather than run shorter.
     if job.iterations < before.iterations:
         changed = sorted({*changed, "iterations"})
+    if without_password(job.buffer.url) != without_password(before.buffer.url) and job.buffer.backend == "redis":
+        log.warning("resuming with the buffer at %s; the run had it at %s, which keeps the entries found so far",
+                    without_password(job.buffer.url), without_password(before.buffer.url))
     if changed:
         raise ValueError("cannot resume with a changed config: " + ", ".join(
             f"{k} was {old.get(k)!r}, now {new.get(k)!r}" for k in changed) + f" ({saved_config}; a resume may "

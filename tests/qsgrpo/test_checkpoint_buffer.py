@@ -187,3 +187,52 @@ def test_the_saved_config_keeps_no_redis_password_and_still_resumes(tmp_path, mo
     assert run.without_password("redis://user:a@b@h:1/0?password=x&db=2") == "redis://user:***@h:1/0?password=***&db=2"
     assert run.without_password("redis://tok@h/0") == "redis://***@h/0"
     assert run.without_password("redis://127.0.0.1:6379/0") == "redis://127.0.0.1:6379/0"
+
+
+def test_the_hard_held_out_set_comes_only_from_the_sft_policys_evaluation(tmp_path, monkeypatch, caplog):
+    """Found by review: with `evaluate` turned on at a resume there was no "before" evaluation, and the
+    first one, of the trained policy, chose the hard held-out ids. Now only "before" writes them; an
+    evaluation without them reports the held-out set alone. (The evaluation itself is a stand-in.)"""
+    import json
+
+    import policy.evaluate
+    import qsgrpo.run as run
+    from driving.datasets import write_jsonl
+    from driving.scenes import generate_samples
+
+    data = tmp_path / "data"
+    data.mkdir()
+    write_jsonl(data / "test.jsonl", generate_samples(6, seed=3))
+    hard_for = {"sft": {0, 2}, "trained": {1, 3, 5}}
+    policy_now = ["trained"]
+
+    def evaluate_samples(engine, tokenizer, samples, benchmark):
+        records = [{"sample_id": s.sample_id, "i": i} for i, s in enumerate(samples)]
+        return {"n": len(records)}, records
+
+    monkeypatch.setattr(policy.evaluate, "evaluate_samples", evaluate_samples)
+    monkeypatch.setattr(policy.evaluate, "summarize", lambda records: {"n": len(records)})
+    monkeypatch.setattr(policy.evaluate, "is_hard", lambda r, *a: r["i"] in hard_for[policy_now[0]])
+    job = load_config(overrides={"out_dir": str(tmp_path / "run"), "eval_samples": 6})
+    (tmp_path / "run").mkdir()
+    with caplog.at_level(logging.WARNING, logger="qsgrpo.run"):
+        after = run.evaluate_sets(job, None, None, data, "after")  # a resume that turned evaluation on
+    assert after["held_out"] == {"n": 6} and after["held_out_hard"] == {} and "no hard held-out set" in caplog.text
+    assert not (tmp_path / "run" / "hard_test_ids.json").exists()
+    policy_now[0] = "sft"
+    assert run.evaluate_sets(job, None, None, data, "before")["held_out_hard"] == {"n": 2}
+    ids = json.loads((tmp_path / "run" / "hard_test_ids.json").read_text())
+    policy_now[0] = "trained"  # the trained policy's hard samples differ; the set stays the SFT policy's
+    assert run.evaluate_sets(job, None, None, data, "after")["held_out_hard"] == {"n": 2}
+    assert json.loads((tmp_path / "run" / "hard_test_ids.json").read_text()) == ids
+
+
+def test_a_resume_may_not_change_the_held_out_set(tmp_path, monkeypatch):
+    import qsgrpo.run as run
+
+    stand_in_training(monkeypatch)
+    base = {"out_dir": str(tmp_path / "run"), "evaluate": False, "buffer.backend": "memory"}
+    run.run_training(load_config(overrides=base))
+    with pytest.raises(ValueError, match=r"eval_samples was 64, now 128"):
+        run.run_training(load_config(overrides={**base, "eval_samples": 128}), resume=True)
+    run.run_training(load_config(overrides={**base, "evaluate": True}), resume=True)  # on or off may change
