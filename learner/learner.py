@@ -39,6 +39,9 @@ Contracts and settled points:
   send, `state()`, `cpu_policy()` and `export_weights()`, is on the CPU, so a driver without a GPU
   can hold it; log-probs stay on the learner's device (they come back to it in `update`), and a GPU
   learner returns them once its kernels have finished, so the loop's phase timers split truly.
+- The policy's parameters live in one buffer per dtype (`learner.flat.flatten_parameters_`, at
+  construction, before the optimiser), so the weights it exports travel in few buffers; values,
+  shapes, strides and alignment are the parameters' own, and so is every number the learner computes.
 The learner knows nothing about engines, buffers, search or rewards beyond the numbers in a group.
 """
 from __future__ import annotations
@@ -53,6 +56,7 @@ from typing import Literal, Sequence
 import torch
 
 from learner.algos import group_advantages, merge_stats, policy_loss
+from learner.flat import flatten_parameters_
 from learner.model import (Batch, GroupBatch, collate, collate_group, collate_vlm, collate_vlm_group,
                            continuation_logprobs, group_logprobs, shares_prompts, state_dict_for_engine)
 
@@ -139,6 +143,8 @@ class LRSchedule:
 class Learner:
     """Policy, frozen reference, AdamW + schedule; see the module docstring for the contracts."""
 
+    flattens_parameters = True  # `learner.flat`; a sharded learner's parameters are FSDP's own
+
     def __init__(self, policy: torch.nn.Module, reference: torch.nn.Module, pad_id: int,
                  settings: LearnerSettings | None = None, version: int = 0, processor=None):
         """`processor`: a VLM policy's processor (`learner.model.vlm_processor`), None for a text policy."""
@@ -152,6 +158,8 @@ class Learner:
         reference_device = next(reference.parameters()).device
         if reference_device != self.device:
             raise ValueError(f"the reference is on {reference_device}, the policy on {self.device}")
+        if self.flattens_parameters:
+            flatten_parameters_(self.policy)  # one buffer per dtype for the weight push (module docstring)
         self.params = [p for p in self.policy.parameters()]
         self.optimizer = torch.optim.AdamW(self.params, lr=s.lr, betas=s.betas, weight_decay=s.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -313,9 +321,10 @@ class Learner:
         return _cpu_copy(state_dict_for_engine(self.policy))
 
     def cpu_policy(self) -> torch.nn.Module:
-        """The policy as a CPU module (to save or send where there is no GPU): the policy itself when
-        it lives on the CPU, else a copy (`module_copy`) that later steps do not change."""
-        return self.policy if self.device.type == "cpu" else module_copy(self.policy, "cpu")
+        """A copy of the policy as a CPU module (`module_copy`; to save or send where there is no GPU)
+        that later steps do not change, each tensor with a storage of its own: pickled, a view of
+        the flat parameters' buffer would carry the whole buffer with it, once per parameter."""
+        return module_copy(self.policy, "cpu")
 
     def state(self) -> dict:
         """Everything to resume exactly (a snapshot of CPU tensors, whatever the learner's device;

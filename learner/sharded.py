@@ -195,6 +195,8 @@ def _copy_shards(received: _Passes, root: _Passes, device: torch.device) -> None
 class ShardedLearner(Learner):
     """One rank of a data-parallel, FSDP-sharded learner; see the module docstring."""
 
+    flattens_parameters = False  # FSDP owns the storage of its sharded parameters
+
     def __init__(self, policy: torch.nn.Module, reference: torch.nn.Module, pad_id: int,
                  settings: LearnerSettings | None = None, version: int = 0, processor=None,
                  device: torch.device | str | None = None, source: torch.nn.Module | None = None):

@@ -254,8 +254,9 @@ def test_synthetic_state_dict_size_and_wire_formats():
     sd = bench_weight_push.synthetic_state_dict(0.01, rows=10, cols=25)  # 1000-byte tensors -> 10 of them
     assert len(sd) == 10 and bench_weight_push.state_bytes(sd) == 10_000
     wire = bench_weight_push.on_wire(sd, "wire")
-    assert wire.nbytes == 10_000 and type(next(iter(wire.arrays.values()))).__name__ == "ndarray"
-    assert bench_weight_push.on_wire(sd, "torch") is sd
+    assert wire.nbytes == 10_000 and type(wire.buffers[0]).__name__ == "ndarray"
+    torch_format = bench_weight_push.on_wire(sd, "torch")
+    assert list(torch_format) == list(sd) and all(torch_format[k].equal(sd[k]) for k in sd)
     with pytest.raises(ValueError):
         bench_weight_push.on_wire(sd, "pickle")
 
@@ -590,3 +591,15 @@ def test_importing_the_benches_leaves_the_thread_environment_alone():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=root,
                          env={**env, "PYTHONPATH": str(root)})
     assert out.stdout.strip() == "True", out.stderr[-2000:]
+
+
+def test_the_benchs_state_dicts_are_held_as_the_learner_holds_them():
+    """The synthetic state dict views one buffer, as a Learner's parameters do, so "wire" sends it as
+    one buffer and "wire/tensor" (the format before) one per tensor; the copy baseline copies the
+    same bytes in one piece."""
+    sd = bench_weight_push.as_the_learner_holds_it(bench_weight_push.synthetic_state_dict(0.01, rows=10, cols=25))
+    assert len(sd) == 10 and bench_weight_push.state_bytes(sd) == 10_000
+    assert len({t.untyped_storage().data_ptr() for t in sd.values()}) == 1
+    assert len(bench_weight_push.on_wire(sd, "wire").buffers) == 1
+    per_tensor = bench_weight_push.on_wire(sd, "wire/tensor")
+    assert len(per_tensor.buffers) == 10 and per_tensor.nbytes == 10_000

@@ -31,10 +31,40 @@ def assert_same(a: dict, b: dict) -> None:
 def test_round_trip_keeps_names_dtypes_shapes_and_values():
     sd = state_dict()
     wire = to_wire(sd)
-    assert all(isinstance(a, np.ndarray) for a in wire.arrays.values())
-    assert wire.dtypes == {"norm.weight": "bfloat16"}
-    assert wire.arrays["norm.weight"].dtype == np.int16
+    assert all(isinstance(b, np.ndarray) and b.dtype == np.uint8 and b.ndim == 1 for b in wire.buffers)
+    assert len(wire.buffers) == len(sd)  # tensors of their own storages: one buffer each
+    assert wire.tensors["norm.weight"][2:] == ("bfloat16", (5,))
     assert wire.nbytes == sum(t.nbytes for t in sd.values())
+    assert_same(from_wire(wire), sd)
+
+
+def test_views_of_one_storage_travel_as_one_buffer_and_tied_ones_once():
+    """A flat learner's parameters (learner.flat) cross as one buffer per dtype: Ray's put pays per
+    buffer (services/wire.py). Tied weights are the same bytes, sent once."""
+    from learner.flat import flatten_parameters_
+
+    model = torch.nn.Sequential(torch.nn.Embedding(11, 6), torch.nn.Linear(6, 11), torch.nn.LayerNorm(11))
+    model[1].weight = model[0].weight  # tied, as a toy policy's head may be
+    model[2].to(torch.bfloat16)
+    flats = flatten_parameters_(model)
+    sd = model.state_dict()
+    wire = to_wire(sd)
+    assert len(wire.buffers) == 2 == len(flats)  # float32 and bfloat16
+    distinct = sum(t.nbytes for name, t in sd.items() if name != "1.weight")
+    assert distinct <= wire.nbytes <= sum(f.nbytes for f in flats)  # the tied one once, and padding only
+    assert wire.tensors["0.weight"][:2] == wire.tensors["1.weight"][:2]
+    assert all(offset % 64 == 0 for _, offset, _, _ in wire.tensors.values())
+    back = from_wire(wire)
+    assert_same(back, sd)
+    assert back["0.weight"].data_ptr() == back["1.weight"].data_ptr()
+
+
+def test_slices_of_a_larger_storage_travel_alone():
+    """Views far apart in one storage (a slice of a big tensor) are not packed with what lies between."""
+    big = torch.arange(10_000, dtype=torch.float32)
+    sd = {"head": big[:10], "tail": big[-10:]}
+    wire = to_wire(sd)
+    assert len(wire.buffers) == 2 and wire.nbytes == 80
     assert_same(from_wire(wire), sd)
 
 
@@ -54,7 +84,7 @@ def test_every_one_byte_torch_dtype_numpy_lacks_round_trips_bit_for_bit(name):
 def test_no_copy_on_either_side_for_contiguous_cpu_tensors():
     sd = state_dict()
     wire = to_wire(sd)
-    assert np.shares_memory(wire.arrays["embed.weight"], sd["embed.weight"].numpy())
+    assert wire.buffers[wire.tensors["embed.weight"][0]].ctypes.data == sd["embed.weight"].data_ptr()
     back = from_wire(wire)
     assert back["embed.weight"].data_ptr() == sd["embed.weight"].data_ptr()
     assert back["norm.weight"].data_ptr() == sd["norm.weight"].data_ptr()
@@ -67,9 +97,10 @@ def test_a_plain_state_dict_passes_through():
 
 def test_bad_wire_dtype_is_an_error_not_garbage():
     wire = to_wire({"w": torch.ones(2, dtype=torch.bfloat16)})
-    wire.dtypes["w"] = "no_such_dtype"
-    with pytest.raises(AttributeError):
-        from_wire(wire)
+    for bad in ("no_such_dtype", "nn"):
+        wire.tensors["w"] = (0, 0, bad, (2,))
+        with pytest.raises(ValueError, match=bad):
+            from_wire(wire)
 
 
 def test_through_the_object_store_an_actor_gets_equal_tensors_and_loads_them(local_ray):
@@ -79,8 +110,9 @@ def test_through_the_object_store_an_actor_gets_equal_tensors_and_loads_them(loc
             model = torch.nn.Linear(5, 7)
             tensors = from_wire(weights)
             model.load_state_dict({"weight": tensors["embed.weight"], "bias": torch.zeros(7)})  # copies
-            array = weights.arrays["embed.weight"]
-            shared = tensors["embed.weight"].data_ptr() == array.ctypes.data  # from_wire made no copy
+            index, offset, _, _ = weights.tensors["embed.weight"]
+            array = weights.buffers[index]
+            shared = tensors["embed.weight"].data_ptr() == array.ctypes.data + offset  # from_wire made no copy
             return {"values": {k: v.clone() for k, v in tensors.items()}, "shared": shared,
                     "writable": array.flags.writeable,
                     "loaded": model.weight.detach().clone()}
