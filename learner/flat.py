@@ -11,8 +11,9 @@ bytes (`bench/bench_weight_push.py`). `services.wire.to_wire` sends each buffer 
 
 Each parameter keeps its object (optimisers and `state_dict` see the same `Parameter`s), its shape
 and its contiguous strides; only its storage moves, and every one starts at a multiple of
-`ALIGN_BYTES` into its buffer, as every tensor of torch's CPU allocator does, so kernels see the
-alignment they saw before and compute the same bits (tests/learner/test_flat.py). The padding
+`ALIGN_BYTES` (64) into its buffer on the CPU, as every tensor of torch's CPU allocator does, and
+of 512 on a GPU, as the CUDA caching allocator's do, so kernels see the alignment they saw before
+and compute the same bits (tests/learner/test_flat.py, on the CPU). The padding
 between parameters is zeros. A parameter whose `.data` is later replaced (`module.to(...)`,
 `load_state_dict(assign=True)`) simply leaves its buffer: `shared_spans` then finds it alone.
 """
@@ -22,18 +23,25 @@ from typing import Iterable, Mapping
 
 import torch
 
-ALIGN_BYTES = 64  # torch's CPU allocator alignment (c10 gAlignment); CUDA's is coarser
+ALIGN_BYTES = 64  # torch's CPU allocator alignment (c10 gAlignment)
+DEVICE_ALIGN_BYTES = 512  # the CUDA caching allocator's block size: a GPU tensor starts at a multiple of it
 
 
-def flatten_parameters_(module: torch.nn.Module, align_bytes: int = ALIGN_BYTES) -> list[torch.Tensor]:
+def align_bytes_on(device: torch.device) -> int:
+    """Where a fresh tensor on `device` starts, as a multiple of bytes: each parameter starts so."""
+    return ALIGN_BYTES if device.type == "cpu" else DEVICE_ALIGN_BYTES
+
+
+def flatten_parameters_(module: torch.nn.Module) -> list[torch.Tensor]:
     """Move `module`'s parameters (tied ones once) into one zero-padded buffer per (device, dtype),
-    each at an `align_bytes`-aligned offset, in `module.parameters()` order; the buffers."""
+    each at an offset aligned as a fresh tensor there would be (`align_bytes_on`), in
+    `module.parameters()` order; the buffers."""
     groups: dict[tuple[torch.device, torch.dtype], list[torch.nn.Parameter]] = {}
     for param in module.parameters():
         groups.setdefault((param.device, param.dtype), []).append(param)
     flats = []
     for (device, dtype), params in groups.items():
-        step = max(1, align_bytes // torch.empty((), dtype=dtype).element_size())
+        step = max(1, align_bytes_on(device) // torch.empty((), dtype=dtype).element_size())
         offsets, total = [], 0
         for param in params:
             offsets.append(total)
@@ -48,13 +56,14 @@ def flatten_parameters_(module: torch.nn.Module, align_bytes: int = ALIGN_BYTES)
     return flats
 
 
-def shared_spans(tensors: Mapping[str, torch.Tensor], slack_bytes: int = ALIGN_BYTES
+def shared_spans(tensors: Mapping[str, torch.Tensor], slack_bytes: int = DEVICE_ALIGN_BYTES
                  ) -> list[tuple[torch.Tensor, dict[str, int]]]:
     """Group contiguous tensors by the storage they view: per group, one uint8 tensor over the span
-    of storage bytes they cover (from a multiple of `ALIGN_BYTES`) and each name's byte offset into it. Tensors of one storage form one
-    group when the span holds nothing else but gaps of under `slack_bytes` per tensor (alignment
-    padding, as `flatten_parameters_` leaves); otherwise, and for a tensor alone, each is its own.
-    Tensors viewing the same bytes (tied weights) share them. No byte is copied."""
+    of storage bytes they cover (from a multiple of `ALIGN_BYTES`) and each name's byte offset into
+    it. Tensors of one storage form one group when the span holds nothing else but gaps of under
+    `slack_bytes` per tensor (alignment padding, as `flatten_parameters_` leaves); otherwise, and
+    for a tensor alone, each is its own. Tensors viewing the same bytes (tied weights) share them.
+    No byte is copied."""
     by_storage: dict[tuple, list[tuple[str, torch.Tensor, int, int]]] = {}
     for name, tensor in tensors.items():
         if not tensor.is_contiguous():
