@@ -137,9 +137,14 @@ def test_module_copy_to_the_cpu_is_an_equal_independent_model():
     assert not torch.equal(copied.lm_head.weight, model.lm_head.weight)
 
 
-def test_a_cpu_learner_hands_out_its_own_policy_and_a_state_later_steps_do_not_change():
+def test_a_cpu_learner_hands_out_a_copy_of_its_policy_and_a_state_later_steps_do_not_change():
+    """`cpu_policy` copies on the CPU too (since the learner's parameters are flat: a pickled view
+    carries its whole buffer), so neither it nor `state()` shares a storage with the live learner."""
     learner = make_learner(lr=5e-3)
-    assert learner.cpu_policy() is learner.policy
+    handed = learner.cpu_policy()
+    assert handed is not learner.policy and same(weights(handed), weights(learner.policy))
+    assert not {t.untyped_storage().data_ptr() for t in tensors_of(handed)} & {
+        t.untyped_storage().data_ptr() for t in tensors_of(learner.policy)}
     run_iteration(learner, groups_of(0))
     state = learner.state()
     buf = io.BytesIO()
