@@ -22,6 +22,9 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
+TOY_BUILD_ENTRIES = frozenset({"manifest.json", "data", "model"})  # what policy.build writes into <cache_dir>/<preset>
+
+
 class PolicyConfig(_Section):
     preset: Literal["tiny", "default"] = Field("default", description="Toy policy preset built when model_path is unset.")
     model_path: str | None = Field(None, description="Directory of an HF-format SFT policy; unset builds the toy policy.")
@@ -29,12 +32,18 @@ class PolicyConfig(_Section):
 
     def foreign_build_dir(self) -> Path | None:
         """`<cache_dir>/<preset>` when the toy policy is to be built there and something other than a
-        toy build is in its place (no `manifest.json` holding a `config_hash`): a build replaces what
-        it finds there, so the job must refuse it rather than delete, say, another run's out_dir."""
+        toy build is in its place: a build replaces what it finds there, so the job must refuse it
+        rather than delete, say, another run's out_dir. A toy build, whole or left half-deleted by a
+        build that was replacing it, holds nothing but `TOY_BUILD_ENTRIES`, and a `manifest.json`
+        it holds has a `config_hash`."""
         if self.model_path is not None:
             return None
         root = Path(self.cache_dir) / self.preset
         if not root.exists() and not root.is_symlink():
+            return None
+        if not root.is_dir() or root.is_symlink() or any(e.name not in TOY_BUILD_ENTRIES for e in root.iterdir()):
+            return root
+        if not (root / "manifest.json").exists():
             return None
         try:
             manifest = json.loads((root / "manifest.json").read_text())

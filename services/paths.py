@@ -19,7 +19,8 @@ the route can answer 422 naming the field. Rules:
   job in `D` clears `D/checkpoints`, which may be another job's out_dir: `registry.OutDirTaken`,
   which also settles two submissions at once): both are 422s naming `out_dir`.
 - `policy.cache_dir`: where the toy policy is to be built (no `policy.model_path`), its
-  `<cache_dir>/<preset>` must be a toy build or not exist (`PolicyConfig.foreign_build_dir`): a
+  `<cache_dir>/<preset>` must be a toy build (whole, or what a build that replaced it left) or not
+  exist (`PolicyConfig.foreign_build_dir`): a
   build deletes what it finds there before moving itself in, which was once another job's out_dir
   (found by review). The driver refuses it too, for a directory made after submission.
 - `buffer.url` may not be chosen by the body: a job's Redis buffer uses the service's own Redis
@@ -184,8 +185,8 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
             parent[loc[-1]] = str(resolved)
     if not errors and (foreign := JobConfig.model_validate(data).policy.foreign_build_dir()) is not None:
         errors.append(_error(("policy", "cache_dir"), f"{foreign} holds something other than a toy policy build, "
-                             "which the job's build would delete: name another cache_dir", "cache_dir_not_a_build",
-                             config.policy.cache_dir))
+                             "which the job's build would delete: name another cache_dir (or remove a broken build "
+                             "there)", "cache_dir_not_a_build", config.policy.cache_dir))
     if "url" in config.buffer.model_fields_set and config.buffer.url != BufferConfig().url:
         errors.append(_error(("buffer", "url"), "the service's jobs use the service's Redis; leave buffer.url unset",
                              "buffer_url_not_allowed", config.buffer.url))

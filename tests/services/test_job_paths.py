@@ -92,10 +92,17 @@ def test_a_cache_dir_whose_build_would_delete_something_else_is_refused(tmp_path
     _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
     assert [(e["loc"], e["type"]) for e in errors] == [(["body", "policy", "cache_dir"], "cache_dir_not_a_build")]
     assert "runs/tiny" in errors[0]["msg"]
-    (root / "runs" / "tiny" / "manifest.json").write_text('{"config_hash": "abc"}')  # a toy build: reused or rebuilt
-    assert confine_job_config(JobConfig.model_validate(body), root, "x")[1] == []
-    (root / "runs" / "tiny" / "manifest.json").write_text("{}")  # a manifest of something else
+    (root / "runs" / "tiny" / "manifest.json").write_text('{"config_hash": "abc"}')  # a manifest does not make it one
     assert confine_job_config(JobConfig.model_validate(body), root, "x")[1][0]["type"] == "cache_dir_not_a_build"
+    build = root / "builds" / "tiny"
+    at_builds = {"policy": {"preset": "tiny", "cache_dir": "builds"}}
+    for entry in ("data", "model"):  # what a build that was replacing this one left of it: rebuilt over
+        (build / entry).mkdir(parents=True)
+        assert confine_job_config(JobConfig.model_validate(at_builds), root, "x")[1] == []
+    (build / "manifest.json").write_text('{"config_hash": "abc"}')  # a whole toy build: reused or rebuilt
+    assert confine_job_config(JobConfig.model_validate(at_builds), root, "x")[1] == []
+    (build / "manifest.json").write_text("{}")  # a manifest of something else
+    assert confine_job_config(JobConfig.model_validate(at_builds), root, "x")[1][0]["type"] == "cache_dir_not_a_build"
     own_model = {**body, "policy": {**body["policy"], "model_path": "runs/tiny"}}  # nothing is built then
     (root / "runs" / "tiny" / "config.json").write_text("{}")
     assert confine_job_config(JobConfig.model_validate({**own_model, "data": {"hard_split": "h.jsonl"}}),
