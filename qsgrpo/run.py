@@ -47,7 +47,8 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
 
     if (foreign := job.policy.foreign_build_dir()) is not None:
         raise ValueError(f"policy.cache_dir: {foreign} holds something other than a toy policy build, which "
-                         f"building {job.policy.preset!r} there would delete; name another cache_dir (or remove a broken build there)")
+                         f"building {job.policy.preset!r} there would delete; name another cache_dir (or remove "
+                         "a broken build there)")
     built = build(job.policy.preset, job.policy.cache_dir, progress=progress)
     return built.model_dir, built.splits["train"].parent, built.manifest
 
