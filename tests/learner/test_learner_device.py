@@ -279,3 +279,24 @@ def test_a_sharded_learner_on_nccl_ranks_computes_what_the_cpu_learner_does(tmp_
             diffs = (moved - wanted).abs()
             assert float((diffs > 1e-4).float().mean()) < 1e-3 and float(diffs.max()) <= 2 * 3e-3 + 1e-6
         assert same(weights(got["policy"]), got["weights"]), dtype
+
+
+@pytest.mark.gpu
+@cuda
+def test_a_cuda_learners_parameters_are_flat_at_the_allocators_alignment_and_cross_as_one_buffer():
+    """learner.flat on a GPU: every parameter a view of one buffer at a multiple of 512 bytes (as the
+    CUDA caching allocator places a fresh tensor), and the wire format copies that one span to the
+    host, equal to the parameters."""
+    from learner.flat import DEVICE_ALIGN_BYTES
+    from learner.model import state_dict_for_engine
+    from services.wire import from_wire, to_wire
+
+    _, gpu = _cuda_pair(lr=5e-3)
+    run_iteration(gpu, groups_of(0))
+    params = list(gpu.policy.parameters())
+    base = min(p.data_ptr() for p in params)
+    assert len({p.untyped_storage().data_ptr() for p in params}) == 1
+    assert all((p.data_ptr() - base) % DEVICE_ALIGN_BYTES == 0 for p in params)
+    wire = to_wire(state_dict_for_engine(gpu.policy))
+    assert len(wire.buffers) == 1
+    assert same(from_wire(wire), {k: v.cpu() for k, v in state_dict_for_engine(gpu.policy).items()})
