@@ -47,12 +47,16 @@ receivers' copies go tensor by tensor, as an engine's weight load does. Four wir
     the one copy an engine's weight load makes (into its existing parameters: buffers the receiver
     keeps from push to push): the bound for a receiver that must own the bytes.
 Each (size, format, N) point is the median of `--repeats` pushes after untimed ones (which also
-give each receiver its buffers): as many as fill the object store once (`--store-mb` / state-dict
-size, at least one): a point's first timed pushes were slow, and more untimed ones shortened them.
-Measured on an AMD EPYC (AVX512) host with the 1500 MB store, the 503 MB "wire" pushes to one
-actor took 0.515, 0.153 and 0.039 s after one untimed push, and 0.151, 0.042 and 0.042 s after
-four; why the first stays slow was not found (the store had taken 503 MB "torch" objects before
-it), and the median of three is a steady push. Copies are timed in the same run.
+give each receiver its buffers). A put is slow where it writes object-store pages that the putting
+process has not written before: it takes a page fault on each (measured on a 2-core AMD EPYC with
+the 1500 MB store, 2026-12-24: the 503 MB puts that took 0.14-0.20 s faulted on every page of the
+object, about 123,000 minor faults, and those of 0.024-0.025 s on none), and which pages a put gets
+is the store's choice, so a point's pushes were slow now and then, first ones most (0.515 s after
+one untimed push, against 0.039 s). So the untimed pushes are at least as many as fill the store
+once (`--store-mb` / state-dict size) and go on, up to three times as many, until a put faults on
+under 1% of its pages; the JSON keeps how many ran (`warmups_done`) and each timed put's faults as
+a fraction of its pages (`put_page_faults`). A job pays those faults once per store page, in its
+first pushes. Copies are timed in the same run.
 The Ray object store is capped at `--store-mb` (this machine is small).
 
 Prints a table and writes JSON (default bench/results/weight_push.json, shape in bench/common.py).
@@ -62,6 +66,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import sys
 import time
@@ -212,33 +217,52 @@ def make_receiver():
 
 
 def warmup_pushes(store_bytes: int, nbytes: int) -> int:
-    """Untimed pushes before a point's timed ones: enough to fill the object store once (module
-    docstring: a point's first pushes were slow)."""
+    """The fewest untimed pushes before a point's timed ones: enough to fill the object store once
+    (module docstring: a put into store pages this process has not written yet is slow)."""
     return max(1, -(-store_bytes // max(nbytes, 1)))
+
+
+PAGE_BYTES = resource.getpagesize()
+WARM_FAULTS = 0.01  # a put is warm once it faults on under this fraction of its pages
+
+
+def page_faults() -> int:
+    """This process's minor page faults so far: a put that writes object-store pages this process
+    has not touched yet takes one on each of them."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
 def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materialize: bool = False,
                  warmups: int = 1) -> dict:
-    """Median seconds of put + receive on every receiver after `warmups` untimed pushes; checks
-    every receiver got every byte."""
+    """Median seconds of put + receive on every receiver after untimed pushes: at least `warmups`,
+    and more (up to three times as many) until a put faults on under `WARM_FAULTS` of its pages;
+    checks every receiver got every byte. Keeps each timed put's faults, as a fraction of pages."""
     import ray
 
-    totals, puts = [], []
-    for _ in range(warmups):
+    pages = max(1, nbytes // PAGE_BYTES)
+    done, faulted = 0, 1.0
+    while done < warmups or (faulted >= WARM_FAULTS and done < 3 * warmups):
+        before = page_faults()
         warm = ray.put(payload)
+        faulted = (page_faults() - before) / pages
         ray.get([r.receive.remote(warm, -1, materialize) for r in receivers])
         del warm
+        done += 1
+    totals, puts, faults = [], [], []
     for version in range(repeats):
+        before = page_faults()
         started = time.perf_counter()
         ref = ray.put(payload)
         put_done = time.perf_counter()
+        faults.append((page_faults() - before) / pages)
         acks = ray.get([r.receive.remote(ref, version, materialize) for r in receivers])
         totals.append(time.perf_counter() - started)
         puts.append(put_done - started)
         if any(a != (version, nbytes) for a in acks):
             raise RuntimeError(f"a receiver got {acks}, expected ({version}, {nbytes}) each")
         del ref
-    return {"push_s": statistics.median(totals), "put_s": statistics.median(puts), "push_runs_s": totals}
+    return {"push_s": statistics.median(totals), "put_s": statistics.median(puts), "push_runs_s": totals,
+            "warmups_done": done, "put_page_faults": faults}
 
 
 def measure(name: str, state_dict: dict, actor_counts, repeats: int, store_bytes: int = 0) -> list[dict]:
