@@ -17,13 +17,18 @@ import yaml
 
 
 def _overrides(pairs: list[str]) -> dict:
+    from qsgrpo.config import parse_yaml
+
     out = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
             raise SystemExit(f"--set expects key=value, got {pair!r}")
         key = key.strip()
-        parsed = yaml.safe_load(value)  # numbers, booleans and null parse as such
+        try:
+            parsed = parse_yaml(value)  # numbers, booleans and null parse as such (qsgrpo.config.ConfigLoader)
+        except yaml.YAMLError as err:
+            raise ValueError(f"--set {key}: {value!r} is not a value ({getattr(err, 'problem', None) or err})") from None
         # ... except into a text field, where `name=2024`, `out_dir=on` or `out_dir=runs/exp #3` mean the
         # text as written (YAML would read a number, a boolean, and `runs/exp` and a comment); null still
         # unsets, and a YAML-quoted value is unquoted
@@ -95,7 +100,14 @@ def main(argv: list[str] | None = None) -> None:
     elif args.command == "train":
         from qsgrpo.run import run_training
 
-        summary = run_training(_job(args), resume=args.resume, progress=True)
+        from qsgrpo.config import ConfigRefused
+
+        job = _job(args)
+        try:
+            summary = run_training(job, resume=args.resume, progress=True)
+        except ConfigRefused as err:  # a refused resume, a cache_dir the build would delete, unusable data
+            print(f"config error: {err}", file=sys.stderr)
+            raise SystemExit(2)
         print(json.dumps(summary, indent=2))
     elif args.command == "serve":
         from services.__main__ import main as serve

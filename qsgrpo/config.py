@@ -8,6 +8,9 @@ Paths are plain strings here; the service resolves them inside its data root.
 from __future__ import annotations
 
 import json
+import re
+import types
+import typing
 from pathlib import Path
 from typing import Literal
 
@@ -18,8 +21,32 @@ Benchmark = Literal["navsim", "nuscenes"]
 TOY_MAX_POSITIONS = 1024  # `policy.toymodel.ModelSize.max_positions` of every preset (not imported: transformers)
 
 
+class ConfigRefused(ValueError):
+    """A job that cannot run as configured (a refused resume, a cache_dir the build would delete,
+    unusable data): the CLI prints it as a config error, not a traceback."""
+
+
+def _admits(annotation, kind: type) -> bool:
+    """Whether a field annotated `annotation` (a type or a union of them) takes `kind`."""
+    if annotation is kind:
+        return True
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return any(_admits(a, kind) for a in typing.get_args(annotation))
+    return False
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_boolean_numbers(cls, value, info: ValidationInfo):
+        """A boolean is not a number here: pydantic would read `k: true` (or YAML 1.1's `k: on`) as 1."""
+        annotation = cls.model_fields[info.field_name].annotation
+        if isinstance(value, bool) and not _admits(annotation, bool) and (
+                _admits(annotation, int) or _admits(annotation, float)):
+            raise ValueError(f"expected a number, got the boolean {value}")
+        return value
 
 
 TOY_BUILD_ENTRIES = frozenset({"manifest.json", "data", "model"})  # what policy.build writes into <cache_dir>/<preset>
@@ -238,13 +265,51 @@ class JobConfig(_Section):
         return self.buffer.hq_threshold if self.buffer.hq_threshold is not None else HQ_THRESHOLD[self.reward_name]
 
 
+_INT, _FLOAT, _BOOL, _TIMESTAMP = (f"tag:yaml.org,2002:{kind}" for kind in ("int", "float", "bool", "timestamp"))
+
+
+class ConfigLoader(yaml.SafeLoader):
+    """YAML as a config means it: the core schema's scalars (decimal integers, so `010` is 10 and not
+    YAML 1.1's octal 8, and `1:30` is text, not base-60 90; plain floats, `1e-6` included; only
+    true/false as booleans, not yes/no/on/off; dates stay text) and no key given twice in one mapping."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if isinstance(key, typing.Hashable):
+                if key in seen:
+                    raise yaml.constructor.ConstructorError(None, None, f"key {key!r} is given twice",
+                                                            key_node.start_mark)
+                seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
+ConfigLoader.yaml_implicit_resolvers = {
+    first: [(tag, regexp) for tag, regexp in resolvers if tag not in (_INT, _FLOAT, _BOOL, _TIMESTAMP)]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+ConfigLoader.add_implicit_resolver(_BOOL, re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
+ConfigLoader.add_implicit_resolver(_INT, re.compile(r"^[-+]?[0-9]+$"), list("-+0123456789"))
+ConfigLoader.add_implicit_resolver(
+    _FLOAT, re.compile(r"^[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?$|^[-+]?\.(?:inf|Inf|INF)$|^\.(?:nan|NaN|NAN)$"),
+    list("-+0123456789."))
+ConfigLoader.add_constructor(_INT, lambda loader, node: int(loader.construct_scalar(node), 10))
+
+
+def parse_yaml(text: str):
+    """`text` read by `ConfigLoader`."""
+    return yaml.load(text, Loader=ConfigLoader)
+
+
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> JobConfig:
     """A JobConfig from an optional YAML file, then nested `overrides` (e.g. from the CLI)."""
     data: dict = {}
     if path is not None:
-        data = yaml.safe_load(Path(path).read_text()) or {}
+        data = parse_yaml(Path(path).read_text())
+        if data is None:  # an empty file: the defaults
+            data = {}
         if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping at the top level")
+            raise ValueError(f"{path}: expected a mapping at the top level, got {type(data).__name__} {data!r:.80}")
     for key, value in (overrides or {}).items():
         _set_dotted(data, key, value)
     return JobConfig.model_validate(data)

@@ -24,7 +24,7 @@ import torch
 from driving.datasets import load_jsonl, write_jsonl
 from driving.schema import Sample
 from qsgrpo.checkpoint import write_atomic
-from qsgrpo.config import JobConfig
+from qsgrpo.config import ConfigRefused, JobConfig
 from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine
 from qsgrpo.loop import resume_step, train
 
@@ -46,7 +46,7 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
     from policy.build import build
 
     if (foreign := job.policy.foreign_build_dir()) is not None:
-        raise ValueError(f"policy.cache_dir: {foreign} holds something other than a toy policy build, which "
+        raise ConfigRefused(f"policy.cache_dir: {foreign} holds something other than a toy policy build, which "
                          f"building {job.policy.preset!r} there would delete; name another cache_dir (or remove "
                          "a broken build there)")
     built = build(job.policy.preset, job.policy.cache_dir, progress=progress)
@@ -68,7 +68,7 @@ def refuse_unreadable_frames(samples: list[Sample], max_frames: int, threads: in
     for sample in samples:
         frames = sample.input.frames
         if len(frames) > max_frames:
-            raise ValueError(f"data.hard_split: sample {sample.sample_id} has {len(frames)} frames; the engine takes "
+            raise ConfigRefused(f"data.hard_split: sample {sample.sample_id} has {len(frames)} frames; the engine takes "
                              f"at most {max_frames} per prompt")
         bare += not frames
         for frame in frames:
@@ -77,7 +77,7 @@ def refuse_unreadable_frames(samples: list[Sample], max_frames: int, threads: in
     try:
         for (frame, sample), error in zip(owners.items(), pool.map(_decode_error, owners)):
             if error is not None:
-                raise ValueError(f"data.hard_split: sample {sample.sample_id}: frame {frame!r} is not a readable "
+                raise ConfigRefused(f"data.hard_split: sample {sample.sample_id}: frame {frame!r} is not a readable "
                                  f"image ({error})")
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
@@ -133,7 +133,7 @@ def refuse_short_context(job: JobConfig, manifest: dict | None) -> None:
     a response (actor.vllm_engine, "Room"). Refused here, before it starts."""
     lengths = (manifest or {}).get("prompt_tokens")
     if lengths and job.engine.max_model_len <= lengths["max"] + 1:
-        raise ValueError(f"engine.max_model_len = {job.engine.max_model_len} does not hold the prompts of policy "
+        raise ConfigRefused(f"engine.max_model_len = {job.engine.max_model_len} does not hold the prompts of policy "
                          f"preset {job.policy.preset!r} (up to {lengths['max']:.0f} tokens, and a response "
                          f"needs room after them); raise it, e.g. to {int(lengths['max']) + job.search.max_tokens}")
 
@@ -146,7 +146,7 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> li
     if job.data.hard_split is not None:
         samples = load_jsonl(job.data.hard_split)
     elif data_dir is None:
-        raise ValueError("data.hard_split is required when policy.model_path is set")
+        raise ConfigRefused("data.hard_split is required when policy.model_path is set")
     else:
         cached = selection_path(job, data_dir)
         if not cached.exists():
@@ -161,7 +161,7 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> li
     if job.data.max_hard_samples is not None:
         samples = samples[: job.data.max_hard_samples]
     if not samples:
-        raise ValueError("no hard samples to train on")
+        raise ConfigRefused("no hard samples to train on")
     return samples
 
 
@@ -244,12 +244,13 @@ def without_password(url: str) -> str:
     and in a `password=` query parameter. Everything else is kept as written."""
     from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
+    scheme, sep, rest = url.partition("://")
+    if sep and "@" in rest:  # the last @ ends the user-info: a password may hold @, :, / ? and # unencoded,
+        userinfo, host = rest.rsplit("@", 1)  # which end a parsed netloc early (so the raw text, not urlsplit's)
+        user, colon, _ = userinfo.partition(":")
+        url = f"{scheme}{sep}{user}:***@{host}" if colon and "/" not in user else f"{scheme}{sep}***@{host}"
     parts = urlsplit(url)
     netloc = parts.netloc
-    if "@" in netloc:  # the last @ ends the user-info: a password may hold @ and : (redis-py parses it so)
-        userinfo, host = netloc.rsplit("@", 1)
-        user, colon, _ = userinfo.partition(":")
-        netloc = f"{user}:***@{host}" if colon else f"***@{host}"
     query = parts.query
     if query:
         pairs = parse_qsl(query, keep_blank_values=True)
@@ -276,7 +277,7 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     try:
         before = JobConfig.model_validate_json(saved_config.read_text())
     except ValueError as exc:
-        raise ValueError(f"cannot resume: {saved_config} is not a valid job config any more ({exc})") from None
+        raise ConfigRefused(f"cannot resume: {saved_config} is not a valid job config any more ({exc})") from None
     old, new = _flat(before.model_dump(mode="json")), _flat(job.model_dump(mode="json"))
     changed = sorted(k for k in old.keys() | new.keys()
                      if old.get(k) != new.get(k) and not any(k == a or (a.endswith(".") and k.startswith(a))
@@ -290,7 +291,7 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
         log.warning("resuming with the buffer at %s; the run had it at %s, which keeps the entries found so far",
                     without_password(job.buffer.url), without_password(before.buffer.url))
     if changed:
-        raise ValueError("cannot resume with a changed config: " + ", ".join(
+        raise ConfigRefused("cannot resume with a changed config: " + ", ".join(
             f"{k} was {old.get(k)!r}, now {new.get(k)!r}" for k in changed) + f" ({saved_config}; a resume may "
             "raise iterations, not lower them; start a new run in another out_dir to change the rest)")
 

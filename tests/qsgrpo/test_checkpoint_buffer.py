@@ -186,6 +186,9 @@ def test_the_saved_config_keeps_no_redis_password_and_still_resumes(tmp_path, mo
     run.run_training(job, resume=True)  # not refused: buffer.url may change on a resume
     assert run.without_password("redis://user:a@b@h:1/0?password=x&db=2") == "redis://user:***@h:1/0?password=***&db=2"
     assert run.without_password("redis://tok@h/0") == "redis://***@h/0"
+    for raw in ("redis://:pa?ss@h:6379/0", "redis://:p/a#ss@h:6379/0", "redis://u:p#w@h/0"):  # urlsplit ends the netloc early
+        assert "pa?ss" not in run.without_password(raw) and "#" not in run.without_password(raw).split("@")[0], raw
+    assert run.without_password("redis://:pa?ss@h:6379/0") == "redis://:***@h:6379/0"
     assert run.without_password("redis://127.0.0.1:6379/0") == "redis://127.0.0.1:6379/0"
 
 

@@ -56,3 +56,52 @@ def test_overrides_of_text_fields_keep_a_hash_and_what_follows_it(tmp_path):
     assert '"out_dir": "runs/exp #3"' in done.stdout and '"namespace": "quoted"' in done.stdout
     refused = qsgrpo_config("--set", "name=run #2", cwd=tmp_path)  # before: `run`, which the name pattern took
     assert refused.returncode == 2 and "config error at name:" in refused.stderr, refused.stderr
+
+
+@pytest.mark.parametrize("sets, expected", [
+    (["iterations=010"], '"iterations": 10'),            # YAML 1.1 read 8 (octal)
+    (["ray.placement_timeout_s=90"], '"placement_timeout_s": 90'),
+    (["optim.lr=1e-6"], '"lr": 1e-6'),                  # YAML 1.1 read the text "1e-6" (no dot)
+])
+def test_numbers_are_read_as_written(tmp_path, sets, expected):
+    done = qsgrpo_config(*[a for s in sets for a in ("--set", s)], cwd=tmp_path)
+    assert done.returncode == 0 and expected in done.stdout, done.stderr
+
+
+@pytest.mark.parametrize("yaml_text, sets, expected", [
+    ("", ["ray.placement_timeout_s=1:30"], "config error at ray.placement_timeout_s:"),  # was base 60: 90
+    ("", ["seed=0x10"], "config error at seed:"),                    # was 16
+    ("", ["search.k=on"], "config error at search.k:"),              # was 1 (YAML 1.1 on = true = 1)
+    ("", ["optim.lr=true"], "config error at optim.lr: Value error, expected a number, got the boolean True"),
+    ("", ["search.k=[1"], "--set search.k: '[1' is not a value"),   # the YAML error names the field
+    ("iterations: 5\nsearch:\n  k: 4\nsearch:\n  b: 2\n", [], "key 'search' is given twice"),
+    ("[]\n", [], "expected a mapping at the top level, got list"),  # was the defaults
+    ("0\n", [], "expected a mapping at the top level, got int"),
+    ("search: {k: yes}\n", [], "config error at search.k:"),
+])
+def test_values_yaml_1_1_would_misread_and_repeated_keys_are_errors(tmp_path, yaml_text, sets, expected):
+    """Found by review: each of these was accepted as something else than it says, silently."""
+    (tmp_path / "job.yaml").write_text(yaml_text)
+    done = qsgrpo_config("--config", "job.yaml", *[a for s in sets for a in ("--set", s)], cwd=tmp_path)
+    assert done.returncode == 2 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_an_empty_file_is_the_defaults_and_on_still_sets_a_flag(tmp_path):
+    (tmp_path / "job.yaml").write_text("")
+    done = qsgrpo_config("--config", "job.yaml", "--set", "evaluate=on", "--set", "name=2024-01-01", cwd=tmp_path)
+    assert done.returncode == 0 and '"evaluate": true' in done.stdout and '"name": "2024-01-01"' in done.stdout
+
+
+def test_a_refused_resume_is_one_error_line_not_a_traceback(tmp_path):
+    """`qsgrpo train --resume` with another config refuses before any work (found by review: it
+    printed a traceback)."""
+    run = tmp_path / "run"
+    run.mkdir()
+    saved = qsgrpo_config("--set", f"out_dir={run}", "--set", "search.k=3", cwd=tmp_path)
+    (run / "config.json").write_text(saved.stdout)
+    done = subprocess.run([sys.executable, "-m", "qsgrpo.cli", "train", "--resume", "--set", f"out_dir={run}"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                          env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "config error: cannot resume with a changed config: search.k was 3, now 6" in done.stderr
+    assert "Traceback" not in done.stderr
