@@ -72,7 +72,8 @@ class Group:
     members: list[GroupMember]
     short: bool
     branch: str  # "no_cache" | "cache" | "grpo"
-    buffer_event: str  # "stored" | "replaced" | "kept" | "none"
+    buffer_event: str  # "stored" | "replaced" | "kept" | "none" | "superseded" (cache branch: a rollout beat the
+    # iteration-start entry, but the buffer held a better one by then, so nothing was replaced)
     buffer_written: bool = False  # whether a buffer.offer of this iteration returned True
     topup_rounds: int = 0
     topup_responses: int = 0
@@ -192,6 +193,13 @@ class _Cache(_State):
         if best is not None and best.reward > self.best_offered:
             self.superseded, self.event, self.best_offered = True, "replaced", best.reward
             self.pending = _entry(self.task.sample_id, best)
+
+    def offered(self, stored: bool) -> None:
+        """The event says what the buffer did: the entry it held at iteration start may have been
+        beaten meanwhile (a retried shard's lost attempt wrote a better one), refusing the offer."""
+        super().offered(stored)
+        if self.superseded:
+            self.event = "replaced" if self.written else "superseded"
 
 
 def _offer_pending(buffer: HighQualityBuffer, states: Sequence[_State]) -> None:

@@ -99,6 +99,15 @@ def _decode_error(frame: str) -> str | None:
     return None
 
 
+def small_hard_set_warning(job: JobConfig, hard: int) -> str | None:
+    """Said when the hard set is smaller than a mini-batch: each iteration then draws all of it
+    (`qsgrpo.loop.minibatch` takes min(size, n)), fewer groups than `data.samples_per_iteration`."""
+    if hard >= job.data.samples_per_iteration:
+        return None
+    return (f"only {hard} hard samples, fewer than data.samples_per_iteration = {job.data.samples_per_iteration}: "
+            f"each iteration trains on {hard} groups")
+
+
 def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:
     """What the job's settings get wrong about the policy it starts from, as sentences to log.
 
@@ -422,6 +431,9 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
     # Only a selection from the toy split needs the engine before the hard samples are known.
     engine = make_engine(job, str(model_dir)) if needs_engine and job.data.hard_split is None else None
     hard = hard_samples(job, engine, tokenizer, data_dir)
+    if (warning := small_hard_set_warning(job, len(hard))) is not None:
+        log.warning("job %s: %s", job.name, warning)
+        warnings.append(warning)
     if processor is not None:
         for warning in refuse_unreadable_frames(hard, engine_config(job).max_images_per_prompt):
             log.warning("job %s: %s", job.name, warning)

@@ -124,6 +124,25 @@ def test_cache_retained_cached_response_is_tau_star_rest_by_confidence():
     assert buffer.offers == [] and buffer.get("x").text == entry.text
 
 
+def test_a_rollout_that_beats_a_stale_cached_entry_but_not_the_buffer_is_no_replacement():
+    """Found by review: the cache branch compares with B(xi) read at iteration start, but a retried
+    shard's lost attempt may have stored better since; the buffer refuses the offer, and the group
+    said "replaced" anyway, which `buffer_replaced` counted."""
+    roll = [t(61, -0.1), t(80, -0.5), t(63, -0.2), t(63, -0.2), t(64, -0.3)]
+    engine = ScriptedEngine({P: roll}, version=5)
+    buffer = RecordingBuffer(engine)
+    stale = cached_entry(buffer, 90, 1.9)
+    assert buffer.offer(BufferEntry("x", text(91), ids(91), 2.5, 4, 2.0))  # what the lost attempt wrote
+    buffer.offers.clear()
+    (group,) = build_groups(engine, buffer, [task(rewards={**REWARDS, 90: 1.9})], [stale], config())
+    assert buffer.offers == [(text(80), 2.1, False, 1)] and buffer.get("x").reward == 2.5
+    assert group.buffer_event == "superseded" and not group.buffer_written
+    assert stale.text not in [m.text for m in group.members]  # the pool still follows the iteration-start read
+    from qsgrpo.metrics import group_metrics
+
+    assert group_metrics([group], HQ)["buffer_replaced"] == 0
+
+
 def test_rollout_supersedes_cache_superseded_removed_all_from_rollouts():
     roll = [t(61, -0.1), t(80, -0.5), t(63, -0.2), t(63, -0.2), t(64, -0.3)]  # last one: the top-up
     engine = ScriptedEngine({P: roll}, version=5)

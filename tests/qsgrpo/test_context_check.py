@@ -9,7 +9,7 @@ import json
 import pytest
 
 from qsgrpo.config import load_config
-from qsgrpo.run import budget_warnings, prepare_job, refuse_short_context
+from qsgrpo.run import budget_warnings, prepare_job, refuse_short_context, small_hard_set_warning
 
 MANIFEST = {"prompt_tokens": {"min": 147.0, "p50": 187.0, "p95": 230.0, "max": 277.0},
             "response_tokens": {"min": 133.0, "p50": 167.0, "p95": 209.0, "max": 254.0}}
@@ -46,3 +46,14 @@ def test_the_job_is_refused_before_its_engine_starts(tmp_path, toy_cache, monkey
                                     "out_dir": str(tmp_path / "run"), "engine.max_model_len": int(longest)})
     with pytest.raises(ValueError, match="engine.max_model_len"):
         prepare_job(config)
+
+
+def test_a_hard_set_smaller_than_a_mini_batch_is_said():
+    """Found by review: 3 hard samples and samples_per_iteration 8 trained 3 groups an iteration
+    with no word of it but the metrics' `groups`."""
+    from qsgrpo.loop import minibatch
+
+    assert len(minibatch(list(range(3)), 0, 8, 42)) == 3  # what the warning is about
+    warning = small_hard_set_warning(job(**{"data.samples_per_iteration": 8}), 3)
+    assert "only 3 hard samples" in warning and "samples_per_iteration = 8" in warning
+    assert small_hard_set_warning(job(**{"data.samples_per_iteration": 8}), 8) is None
