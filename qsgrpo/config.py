@@ -297,8 +297,12 @@ ConfigLoader.add_constructor(_INT, lambda loader, node: int(loader.construct_sca
 
 
 def parse_yaml(text: str):
-    """`text` read by `ConfigLoader`."""
-    return yaml.load(text, Loader=ConfigLoader)
+    """`text` read by `ConfigLoader` (a SafeLoader: plain data only, never objects)."""
+    loader = ConfigLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> JobConfig:
