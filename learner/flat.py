@@ -3,8 +3,8 @@
 The learner keeps its policy's parameters this way so that its weights leave it in few large
 buffers instead of one per tensor (issue 6, weight push): Ray's put copies each out-of-band buffer
 of over 1 MiB with a pool of threads started for that buffer, a fixed cost per buffer that, for a
-503 MB state dict of 60 tensors on a 2-core host, doubled the put against one buffer of the same
-bytes (`bench/bench_weight_push.py`). `services.wire.to_wire` sends each buffer once
+503 MB state dict of 60 tensors on a 2-core host, made the put about 1.3x as long as one buffer of
+the same bytes (`bench/bench_weight_push.py`; twice as long with the other core busy). `services.wire.to_wire` sends each buffer once
 (`shared_spans`), so the push of a flat learner's state dict is one buffer per dtype.
 
     flats = flatten_parameters_(model)     # before the optimiser is made; values unchanged

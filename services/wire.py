@@ -8,8 +8,9 @@ the storages the tensors view, as uint8 numpy arrays, and each tensor's buffer, 
 dtype and shape (so bfloat16, the float8 types and packed float4, which numpy lacks, travel like any
 other). Tensors viewing one storage travel in one buffer: the learner keeps its parameters in one
 buffer per dtype (`learner.flat`), because Ray's put pays a fixed cost per buffer of over 1 MiB
-(a pool of copy threads started for each) that doubled the put of a 503 MB state dict of 60
-tensors against one buffer of the same bytes on a 2-core host. The engine's weight load copies
+(a pool of copy threads started for each) that made the put of a 503 MB state dict of 60
+tensors about 1.3x as long as one buffer of the same bytes on a 2-core host (twice as long with
+the other core busy). The engine's weight load copies
 the tensors into its own parameters, which is the only copy a receiver makes.
 
     wire = to_wire(state_dict)        # learner side: no copy for CPU tensors (byte views of their storages)
