@@ -143,7 +143,8 @@ class _Search:
         c = self.config
         budget = c.max_tokens - len(node.unit_ids)
         if budget < 1:  # `absorb` closes such nodes, so selection cannot return one
-            raise AssertionError(f"node with {len(node.unit_ids)} tokens of units selected, max_tokens={c.max_tokens}")
+            raise AssertionError(f"node with {len(node.unit_ids)} tokens of units selected, "
+                                 f"max_tokens={c.max_tokens}")
         return SampleRequest(prefix_ids=node.prefix_ids, n=c.b, max_tokens=budget,
                              temperature=c.temperature, top_p=c.top_p, images=self.task.images)
 

@@ -4,8 +4,9 @@ The learner keeps its policy's parameters this way so that its weights leave it 
 buffers instead of one per tensor (issue 6, weight push): Ray's put copies each out-of-band buffer
 of over 1 MiB with a pool of threads started for that buffer, a fixed cost per buffer that, for a
 503 MB state dict of 60 tensors on a 2-core host, made the put about 1.3x as long as one buffer of
-the same bytes (`bench/bench_weight_push.py`; twice as long with the other core busy). `services.wire.to_wire` sends each buffer once
-(`shared_spans`), so the push of a flat learner's state dict is one buffer per dtype.
+the same bytes (`bench/bench_weight_push.py`; twice as long with the other core busy).
+`services.wire.to_wire` sends each buffer once (`shared_spans`), so the push of a flat learner's
+state dict is one buffer per dtype.
 
     flats = flatten_parameters_(model)     # before the optimiser is made; values unchanged
 
@@ -13,8 +14,8 @@ Each parameter keeps its object (optimisers and `state_dict` see the same `Param
 and its contiguous strides; only its storage moves, and every one starts at a multiple of
 `ALIGN_BYTES` (64) into its buffer on the CPU, as every tensor of torch's CPU allocator does, and
 of 512 on a GPU, as the CUDA caching allocator's do, so kernels see the alignment they saw before
-and compute the same bits (tests/learner/test_flat.py, on the CPU). The padding
-between parameters is zeros. A parameter whose `.data` is later replaced (`module.to(...)`,
+and compute the same bits (tests/learner/test_flat.py, on the CPU). The padding between parameters
+is zeros. A parameter whose `.data` is later replaced (`module.to(...)`,
 `load_state_dict(assign=True)`) simply leaves its buffer: `shared_spans` then finds it alone.
 """
 from __future__ import annotations
@@ -41,7 +42,7 @@ def flatten_parameters_(module: torch.nn.Module) -> list[torch.Tensor]:
         groups.setdefault((param.device, param.dtype), []).append(param)
     flats = []
     for (device, dtype), params in groups.items():
-        step = max(1, align_bytes_on(device) // torch.empty((), dtype=dtype).element_size())
+        step = max(1, align_bytes_on(device) // dtype.itemsize)
         offsets, total = [], 0
         for param in params:
             offsets.append(total)

@@ -42,9 +42,10 @@ class _Section(BaseModel):
     @classmethod
     def _no_boolean_numbers(cls, value, info: ValidationInfo):
         """A boolean is not a number here: pydantic would read `k: true` (or YAML 1.1's `k: on`) as 1."""
+        if not isinstance(value, bool):
+            return value
         annotation = cls.model_fields[info.field_name].annotation
-        if isinstance(value, bool) and not _admits(annotation, bool) and (
-                _admits(annotation, int) or _admits(annotation, float)):
+        if not _admits(annotation, bool) and (_admits(annotation, int) or _admits(annotation, float)):
             raise ValueError(f"expected a number, got the boolean {value}")
         return value
 
@@ -77,6 +78,14 @@ class PolicyConfig(_Section):
         except (OSError, ValueError):
             return root
         return None if isinstance(manifest, dict) and "config_hash" in manifest else root
+
+    def foreign_build_refusal(self) -> str | None:
+        """Why a job must not build here (`foreign_build_dir`), or None: what the API's 422 and the
+        driver's refusal say."""
+        if (foreign := self.foreign_build_dir()) is None:
+            return None
+        return (f"{foreign} holds something other than a toy policy build, which building {self.preset!r} there "
+                "would delete: name another cache_dir (or remove a broken build there)")
 
 
 class DataConfig(_Section):

@@ -45,10 +45,8 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
         return Path(job.policy.model_path), None, None
     from policy.build import build
 
-    if (foreign := job.policy.foreign_build_dir()) is not None:
-        raise ConfigRefused(f"policy.cache_dir: {foreign} holds something other than a toy policy build, which "
-                         f"building {job.policy.preset!r} there would delete; name another cache_dir (or remove "
-                         "a broken build there)")
+    if (refusal := job.policy.foreign_build_refusal()) is not None:
+        raise ConfigRefused(f"policy.cache_dir: {refusal}")
     built = build(job.policy.preset, job.policy.cache_dir, progress=progress)
     return built.model_dir, built.splits["train"].parent, built.manifest
 
@@ -68,8 +66,8 @@ def refuse_unreadable_frames(samples: list[Sample], max_frames: int, threads: in
     for sample in samples:
         frames = sample.input.frames
         if len(frames) > max_frames:
-            raise ConfigRefused(f"data.hard_split: sample {sample.sample_id} has {len(frames)} frames; the engine takes "
-                             f"at most {max_frames} per prompt")
+            raise ConfigRefused(f"data.hard_split: sample {sample.sample_id} has {len(frames)} frames; the "
+                                f"engine takes at most {max_frames} per prompt")
         bare += not frames
         for frame in frames:
             owners.setdefault(frame, sample)
@@ -77,8 +75,8 @@ def refuse_unreadable_frames(samples: list[Sample], max_frames: int, threads: in
     try:
         for (frame, sample), error in zip(owners.items(), pool.map(_decode_error, owners)):
             if error is not None:
-                raise ConfigRefused(f"data.hard_split: sample {sample.sample_id}: frame {frame!r} is not a readable "
-                                 f"image ({error})")
+                raise ConfigRefused(f"data.hard_split: sample {sample.sample_id}: frame {frame!r} is not a "
+                                    f"readable image ({error})")
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     if not bare:
@@ -142,9 +140,10 @@ def refuse_short_context(job: JobConfig, manifest: dict | None) -> None:
     a response (actor.vllm_engine, "Room"). Refused here, before it starts."""
     lengths = (manifest or {}).get("prompt_tokens")
     if lengths and job.engine.max_model_len <= lengths["max"] + 1:
-        raise ConfigRefused(f"engine.max_model_len = {job.engine.max_model_len} does not hold the prompts of policy "
-                         f"preset {job.policy.preset!r} (up to {lengths['max']:.0f} tokens, and a response "
-                         f"needs room after them); raise it, e.g. to {int(lengths['max']) + job.search.max_tokens}")
+        raise ConfigRefused(f"engine.max_model_len = {job.engine.max_model_len} does not hold the prompts of "
+                            f"policy preset {job.policy.preset!r} (up to {lengths['max']:.0f} tokens, and a "
+                            f"response needs room after them); raise it, e.g. to "
+                            f"{int(lengths['max']) + job.search.max_tokens}")
 
 
 def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> list[Sample]:
@@ -296,9 +295,10 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     # `--set iterations=N` gets the default instead, and is refused here rather than run shorter.
     if job.iterations < before.iterations:
         changed = sorted({*changed, "iterations"})
-    if without_password(job.buffer.url) != without_password(before.buffer.url) and job.buffer.backend == "redis":
+    now, was = without_password(job.buffer.url), without_password(before.buffer.url)
+    if now != was and job.buffer.backend == "redis":
         log.warning("resuming with the buffer at %s; the run had it at %s, which keeps the entries found so far",
-                    without_password(job.buffer.url), without_password(before.buffer.url))
+                    now, was)
     if changed:
         raise ConfigRefused("cannot resume with a changed config: " + ", ".join(
             f"{k} was {old.get(k)!r}, now {new.get(k)!r}" for k in changed) + f" ({saved_config}; a resume may "

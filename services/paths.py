@@ -20,9 +20,8 @@ the route can answer 422 naming the field. Rules:
   which also settles two submissions at once): both are 422s naming `out_dir`.
 - `policy.cache_dir`: where the toy policy is to be built (no `policy.model_path`), its
   `<cache_dir>/<preset>` must be a toy build (whole, or what a build that replaced it left) or not
-  exist (`PolicyConfig.foreign_build_dir`): a
-  build deletes what it finds there before moving itself in, which was once another job's out_dir
-  (found by review). The driver refuses it too, for a directory made after submission.
+  exist (`PolicyConfig.foreign_build_dir`): a build deletes what it finds there before moving
+  itself in, which was once another job's out_dir (found by review). The driver refuses it too, for a directory made after submission.
 - `buffer.url` may not be chosen by the body: a job's Redis buffer uses the service's own Redis
   (the driver fills it in from its settings), so a body cannot make the service dial elsewhere.
 - `buffer.backend` left unset becomes `redis`: a service job's buffer lives in the service's Redis
@@ -183,11 +182,10 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
                                       "another out_dir", "out_dir_holds_a_run", value))
         else:
             parent[loc[-1]] = str(resolved)
-    if not errors and (foreign := JobConfig.model_validate(data).policy.foreign_build_dir()) is not None:
-        errors.append(_error(("policy", "cache_dir"), f"{foreign} holds something other than a toy policy build, "
-                             "which the job's build would delete: name another cache_dir (or remove a broken build "
-                             "there)", "cache_dir_not_a_build", config.policy.cache_dir))
+    confined = JobConfig.model_validate(data)
+    if not errors and (refusal := confined.policy.foreign_build_refusal()) is not None:
+        errors.append(_error(("policy", "cache_dir"), refusal, "cache_dir_not_a_build", config.policy.cache_dir))
     if "url" in config.buffer.model_fields_set and config.buffer.url != BufferConfig().url:
         errors.append(_error(("buffer", "url"), "the service's jobs use the service's Redis; leave buffer.url unset",
                              "buffer_url_not_allowed", config.buffer.url))
-    return JobConfig.model_validate(data), errors
+    return confined, errors

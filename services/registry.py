@@ -298,8 +298,7 @@ class JobRegistry:
     def update(self, job_id: str, **fields: Any) -> None:
         """Overwrite `fields` of an existing job (no state check)."""
         key = self._job_key(job_id)
-        if not self._call(lambda: self._client.exists(key)):
-            raise JobNotFound(job_id)
+        self._call(lambda: self._require(key, job_id))
         self._call(lambda: self._client.hset(key, mapping=_encode({**fields, "updated_at": time.time()})))
 
     def record_iteration(self, job_id: str, step: int, metrics: dict[str, Any], drop_later: bool = False) -> None:

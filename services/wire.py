@@ -10,8 +10,8 @@ other). Tensors viewing one storage travel in one buffer: the learner keeps its 
 buffer per dtype (`learner.flat`), because Ray's put pays a fixed cost per buffer of over 1 MiB
 (a pool of copy threads started for each) that made the put of a 503 MB state dict of 60
 tensors about 1.3x as long as one buffer of the same bytes on a 2-core host (twice as long with
-the other core busy). The engine's weight load copies
-the tensors into its own parameters, which is the only copy a receiver makes.
+the other core busy). The engine's weight load copies the tensors into its own parameters, which
+is the only copy a receiver makes.
 
     wire = to_wire(state_dict)        # learner side: no copy for CPU tensors (byte views of their storages)
     state_dict = from_wire(wire)      # actor side: torch views of the buffers, no copy
@@ -80,6 +80,6 @@ def from_wire(wire: WireWeights | Mapping[str, torch.Tensor]) -> dict[str, torch
         if count == 0:  # no bytes to view (and a view of none cannot change its dtype)
             out[name] = torch.empty(shape, dtype=dtype)
             continue
-        size = count * torch.empty((), dtype=dtype).element_size()
+        size = count * dtype.itemsize
         out[name] = buffers[index][offset:offset + size].view(dtype).view(shape)
     return out

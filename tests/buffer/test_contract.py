@@ -303,21 +303,17 @@ class LosesReplies:
         self.script, self.plan, self.meanwhile, self.calls = script, list(plan), meanwhile, 0
 
     def __call__(self, keys, args):
+        import redis
+
         self.calls += 1
         after = self.plan.pop(0) if self.plan else None
         if after is False:
-            raise redis_errors().ConnectionError("lost on the way")
+            raise redis.exceptions.ConnectionError("lost on the way")
         reply = self.script(keys=keys, args=args)
         if after:
             self.meanwhile()
-            raise redis_errors().ConnectionError("reply lost")
+            raise redis.exceptions.ConnectionError("reply lost")
         return reply
-
-
-def redis_errors():
-    import redis
-
-    return redis.exceptions
 
 
 def test_redis_offer_whose_reply_was_lost_reports_what_it_did(redis_server):
