@@ -116,6 +116,8 @@ class JobPlacement:
     group belongs to the driver: Ray removes it (and the actors in it) when the driver exits;
     `remove()` does so at once (a driver that runs several jobs in one process)."""
 
+    SETTLE_S = 2.0  # a reservation in flight, of a group that fits, finishes well within this
+
     def __init__(self, job: JobConfig, prefix: str):
         from ray.util import placement_group
 
@@ -129,10 +131,14 @@ class JobPlacement:
         self.timeout_s, self.strategy = r.placement_timeout_s, r.placement_strategy
         self.group = placement_group(self.bundles, strategy=self.strategy, name=f"{prefix}-placement") \
             if self.bundles else None
+        self._placed = False
 
     def wait(self) -> None:
         """Return once every bundle is reserved; else remove the group and raise PlacementTimeout."""
-        if self.group is None or self.group.wait(self.timeout_s):
+        if self.group is None:
+            return
+        if self.group.wait(self.timeout_s):
+            self._placed = True
             return
         self.remove()
         raise PlacementTimeout(
@@ -151,11 +157,21 @@ class JobPlacement:
         return {"scheduling_strategy": PlacementGroupSchedulingStrategy(self.group, placement_group_bundle_index=slot)}
 
     def remove(self) -> None:
-        if self.group is not None:
-            from ray.util import remove_placement_group
+        """Remove the group and the actors in it. Ray (2.60) leaks a group's bundles when it is removed
+        while they are being reserved: their resources stay taken for the cluster's life, and a later
+        group that needs them never places (measured on a busy local Ray of 2 CPUs: a leak of 1.25
+        CPUs within 16-28 create-then-remove cycles of a group that fits, each time;
+        tests/services/test_ray_placement.py). So a group not known to be placed first gets
+        `SETTLE_S` to finish a reservation in flight. A group that does not fit stays queued and
+        costs the wait in full before its removal."""
+        if self.group is None:
+            return
+        from ray.util import remove_placement_group
 
-            remove_placement_group(self.group)
-            self.group = None
+        if not self._placed:
+            self.group.wait(self.SETTLE_S)
+        remove_placement_group(self.group)
+        self.group, self._placed = None, False
 
 
 def shard_bounds(n: int, parts: int) -> list[tuple[int, int]]:

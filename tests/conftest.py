@@ -18,7 +18,8 @@ The Ray clusters, one each for the whole session (a cluster start and stop cost 
   namespace `qsgrpo-tests`; its GCS takes a random free port, never Redis's 6379), workers
   importing this checkout single-threaded; started by the first module that asks. After every
   module, each actor it left under a name and each placement group it left is removed, and the
-  fixture waits until both CPUs are free again, so each module starts on an empty cluster.
+  fixture waits until both CPUs are free again, so each module starts on an empty cluster; a module
+  after which they do not come free fails its teardown, and the local Ray is started anew.
 """
 from __future__ import annotations
 
@@ -194,8 +195,7 @@ def ray_head():
         shutil.rmtree(temp, ignore_errors=True)
 
 
-@pytest.fixture(scope="session")
-def _local_ray_session():
+def _start_local_ray() -> None:
     import ray
 
     from tests.services.clusters import LOCAL_RAY_CPUS, local_ray_env
@@ -204,13 +204,30 @@ def _local_ray_session():
     ray.init(address="local", num_cpus=LOCAL_RAY_CPUS, include_dashboard=False, log_to_driver=False,
              namespace="qsgrpo-tests", runtime_env={"env_vars": local_ray_env()})
     print(f"ray.init: {time.perf_counter() - started:.1f} s, GCS {ray.get_runtime_context().gcs_address}")
+
+
+@pytest.fixture(scope="session")
+def _local_ray_session():
+    import ray
+
+    _start_local_ray()
     yield
     ray.shutdown()
 
 
 @pytest.fixture(scope="module")
 def local_ray(_local_ray_session):
+    """The session's local Ray, emptied after each module. A module that leaves CPUs taken fails its
+    teardown, and the next module gets a new local Ray: a leak (a placement group's bundles, say)
+    fails the module that made it, not every later one (each waiting out its timeouts)."""
+    import ray
+
     from tests.services.clusters import empty_local_ray
 
     yield
-    empty_local_ray()
+    try:
+        empty_local_ray()
+    except AssertionError:
+        ray.shutdown()
+        _start_local_ray()
+        raise

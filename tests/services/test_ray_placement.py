@@ -19,7 +19,8 @@ from services.ray_backend import JobPlacement, PlacementTimeout
 
 
 def job(name: str, **ray_section) -> JobConfig:
-    return JobConfig.model_validate({"name": name, "ray": {"backend": "ray", **ray_section}})
+    """A Ray job; it waits 30 s to be placed, not the default 300 (an empty cluster places one in ms)."""
+    return JobConfig.model_validate({"name": name, "ray": {"backend": "ray", "placement_timeout_s": 30, **ray_section}})
 
 
 def free_cpus(expected: float, timeout_s: float = 10.0) -> float:
@@ -65,6 +66,17 @@ def test_bundles_follow_the_ray_section_and_an_actor_without_resources_gets_none
     assert nothing.group is None and nothing.options(0) == {} and nothing.options(1) == {}
     nothing.wait()  # nothing to place: returns at once
     nothing.remove()
+
+
+def test_a_group_removed_as_soon_as_it_is_made_gives_back_all_it_reserved(local_ray):
+    """Ray leaks the bundles of a group removed while they are being reserved (here one such leak of
+    1.25 CPUs came in 16-28 create-then-remove cycles, and a later group of 1.5 CPUs then never
+    placed: the pattern in which the CI run of 2026-12-24 failed these tests, then hung). `remove()` lets a
+    reservation in flight finish first. 100 cycles of the shape that leaked."""
+    spec = job("churn", rollout_actors=1, cpus_per_actor=0.5, learner_cpus=0.25, learner_workers=3)
+    for cycle in range(100):
+        JobPlacement(spec, f"churn-{cycle}").remove()
+        assert free_cpus(2.0, timeout_s=5.0) == 2.0, f"cycle {cycle} left {ray.available_resources()}"
 
 
 def test_a_job_that_does_not_fit_fails_naming_its_bundles_and_starts_no_actor(local_ray, tmp_path):
