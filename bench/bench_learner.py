@@ -227,9 +227,7 @@ def parse_args(argv=None):
 
 
 def job_config(args, out_dir: str, pinned: dict | None = None):
-    import yaml
-
-    from qsgrpo.config import load_config
+    from qsgrpo.config import load_config, parse_yaml  # parse_yaml: as the CLI reads --set
 
     overrides = {"policy.preset": args.preset, "iterations": args.iterations, "mode": args.mode,
                  "out_dir": out_dir, "evaluate": False, "checkpoint_every": 10_000, "name": "bench-learner",
@@ -238,7 +236,7 @@ def job_config(args, out_dir: str, pinned: dict | None = None):
         overrides["policy.cache_dir"] = args.cache_dir
     for pair in args.set:
         key, _, value = pair.partition("=")
-        overrides[key] = yaml.safe_load(value)
+        overrides[key] = parse_yaml(value)
     return load_config(overrides=overrides)
 
 

@@ -52,7 +52,7 @@ from driving.datasets import load_jsonl  # noqa: E402
 # --------------------------------------------------------------------------------- training runs
 def parse_variant(text: str) -> dict:
     """`--variant "TAG:key=value,key=value"` -> a qs_grpo run spec's tag and JobConfig overrides."""
-    import yaml
+    from qsgrpo.config import parse_yaml  # as the CLI reads --set
 
     tag, sep, pairs = text.partition(":")
     if not sep or not tag.strip():
@@ -62,7 +62,7 @@ def parse_variant(text: str) -> dict:
         key, eq, value = pair.partition("=")
         if not eq or not key.strip():
             raise ValueError(f"--variant {text!r}: {pair!r} is not key=value")
-        overrides[key.strip()] = yaml.safe_load(value)
+        overrides[key.strip()] = parse_yaml(value)
     return {"tag": tag.strip(), "overrides": overrides}
 
 
@@ -215,14 +215,14 @@ def parse_args(argv=None):
 
 
 def base_overrides(args) -> dict:
-    import yaml
+    from qsgrpo.config import parse_yaml  # as the CLI reads --set
 
     base = {"policy.preset": args.preset, "iterations": args.iterations, "evaluate": False,
             "data.samples_per_iteration": args.samples_per_iteration, "data.max_hard_samples": args.max_hard,
             "checkpoint_every": args.eval_every or args.iterations}
     if args.cache_dir:
         base["policy.cache_dir"] = args.cache_dir
-    base.update({k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in args.set)})
+    base.update({k: parse_yaml(v) for k, _, v in (p.partition("=") for p in args.set)})
     return base
 
 
