@@ -9,7 +9,9 @@
   `cancelled` at once; `force=True` also stops a running driver (SIGTERM; the driver records it).
 - resume: a `failed` or `cancelled` job is re-queued and re-submitted with `--resume`, which
   continues from the last checkpoint in its `out_dir`; each submission gets a fresh, readable id
-  `qsgrpo-<name>-<job id>-<attempt>`.
+  `qsgrpo-<name>-<job id>-<attempt>`. A launch first claims its attempt in the registry, in one
+  step, from the attempt before it; a job cancelled before its launch was recorded, or resumed
+  again meanwhile, is not launched by the earlier call (one driver per attempt).
 - refresh: a job the registry calls active whose driver the launcher reports finished (killed,
   crashed before recording a result) is marked `failed` (or `cancelled` if a cancel was asked for),
   so a dead driver never leaves a job `running` forever. So is a `running` job whose submission
@@ -306,8 +308,16 @@ class JobService:
         return self._launch(record, attempt=1, resume=False)
 
     def _launch(self, record: JobRecord, attempt: int, resume: bool) -> JobRecord:
+        """Claim `attempt` and start its driver. The claim is one step that holds only while the job is
+        queued, unlaunched and at the attempt before: a cancel (and perhaps another resume) that came
+        in since the job was queued leaves nothing for this call to launch, and two resumes that
+        raced for one attempt start one driver, not two under one submission id."""
         sid = submission_id(record, attempt)
-        self.registry.update(record.id, submission_id=sid, attempts=attempt, resume=resume)
+        claimed = self.registry.transition(record.id, ["queued"], "queued",
+                                           where={"attempts": attempt - 1, "submission_id": None},
+                                           submission_id=sid, attempts=attempt, resume=resume)
+        if not claimed:
+            return self.registry.get(record.id)
         try:
             self.launcher.submit(record.id, sid, resume=resume, name=record.name)
         except LaunchError as exc:  # fails this attempt only (not one a cancel and resume put there meanwhile)

@@ -332,6 +332,49 @@ def test_a_launch_failure_fails_only_its_own_attempt(service):
     assert (now.state, now.submission_id, now.error) == ("queued", f"qsgrpo-slow-launch-{job.id}-3", None)
 
 
+def test_a_cancel_and_resume_before_a_resumes_launch_give_one_driver_per_attempt(service):
+    """Resume A re-queues the job; before A records its launch, a cancel (the job is queued with no
+    submission, so it is cancelled at once) and resume B arrive. A and B each launched attempt 2:
+    two drivers under one submission id, training into one out_dir. An attempt's launch is now
+    claimed in one step with the attempt before it, so one of them launches it and the other
+    launches nothing."""
+    job = _submit(service, "raced")
+    service.cancel(job.id)
+    transition = service.registry.transition
+    raced = []
+
+    def requeue_then_let_others_in(job_id, from_states, to_state, **kwargs):
+        done = transition(job_id, from_states, to_state, **kwargs)
+        if to_state == "queued" and set(from_states) == {"failed", "cancelled"} and not raced:
+            raced.append(True)
+            assert service.cancel(job_id).state == "cancelled"  # queued, not yet launched: at once
+            service.resume(job_id)  # B, all of it, before A goes on
+        return done
+
+    service.registry.transition = requeue_then_let_others_in
+    service.resume(job.id)  # A
+    service.registry.transition = transition
+    now = service.registry.get(job.id)
+    sid = f"qsgrpo-raced-{job.id}-2"
+    assert raced and service.launcher.submitted == [(job.id, f"qsgrpo-raced-{job.id}-1", False), (job.id, sid, True)]
+    assert (now.state, now.submission_id, now.attempts, now.cancel_requested) == ("queued", sid, 2, False)
+
+
+def test_a_job_cancelled_before_its_first_launch_is_not_launched(service):
+    """A cancel between the job's registration and its launch record leaves it cancelled, and no
+    driver is started for it."""
+    create = service.registry.create
+
+    def create_then_cancel(*args, **kwargs):
+        record = create(*args, **kwargs)
+        assert service.cancel(record.id).state == "cancelled"
+        return record
+
+    service.registry.create = create_then_cancel
+    job = _submit(service, "early-cancel")
+    assert (job.state, job.submission_id, service.launcher.submitted) == ("cancelled", None, [])
+
+
 def test_an_error_is_recorded_with_its_frames_even_when_its_message_is_long_or_its_str_raises():
     """The message came first and the traceback's last line repeats it, so a 5,000-character message
     left no stack frame in the stored error; an exception whose __str__ raised recorded nothing."""
