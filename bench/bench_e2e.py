@@ -106,10 +106,10 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> None:
-    from qsgrpo.config import parse_yaml  # as the CLI reads --set
+    from qsgrpo.cli import parse_overrides
 
     args = parse_args(argv)
-    extra = {k: parse_yaml(v) for k, _, v in (p.partition("=") for p in args.set)}
+    extra = parse_overrides(args.set)
     run = Run("e2e", {**vars(args), "overrides": extra})
     results: dict[str, list[dict]] = {m: [] for m in MODES}
     with tempfile.TemporaryDirectory(prefix="bench-e2e-") as tmp:

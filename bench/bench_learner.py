@@ -227,16 +227,15 @@ def parse_args(argv=None):
 
 
 def job_config(args, out_dir: str, pinned: dict | None = None):
-    from qsgrpo.config import load_config, parse_yaml  # parse_yaml: as the CLI reads --set
+    from qsgrpo.cli import parse_overrides
+    from qsgrpo.config import load_config
 
     overrides = {"policy.preset": args.preset, "iterations": args.iterations, "mode": args.mode,
                  "out_dir": out_dir, "evaluate": False, "checkpoint_every": 10_000, "name": "bench-learner",
                  **(pinned_overrides(pinned) if pinned else {})}
     if args.cache_dir:
         overrides["policy.cache_dir"] = args.cache_dir
-    for pair in args.set:
-        key, _, value = pair.partition("=")
-        overrides[key] = parse_yaml(value)
+    overrides.update(parse_overrides(args.set))
     return load_config(overrides=overrides)
 
 

@@ -52,18 +52,17 @@ from driving.datasets import load_jsonl  # noqa: E402
 # --------------------------------------------------------------------------------- training runs
 def parse_variant(text: str) -> dict:
     """`--variant "TAG:key=value,key=value"` -> a qs_grpo run spec's tag and JobConfig overrides."""
-    from qsgrpo.config import parse_yaml  # as the CLI reads --set
+    from qsgrpo.cli import parse_overrides
 
     tag, sep, pairs = text.partition(":")
     if not sep or not tag.strip():
         raise ValueError(f"--variant {text!r}: expected 'TAG:key=value[,key=value...]'")
-    overrides = {}
-    for pair in filter(None, (p.strip() for p in pairs.split(","))):
-        key, eq, value = pair.partition("=")
+    pairs = [p.strip() for p in pairs.split(",") if p.strip()]
+    for pair in pairs:
+        key, eq, _ = pair.partition("=")
         if not eq or not key.strip():
             raise ValueError(f"--variant {text!r}: {pair!r} is not key=value")
-        overrides[key.strip()] = parse_yaml(value)
-    return {"tag": tag.strip(), "overrides": overrides}
+    return {"tag": tag.strip(), "overrides": parse_overrides(pairs)}
 
 
 def run_specs(seeds: list[int], spec_threshold: float, low: float | None, variants: Sequence[dict] = ()) -> list[dict]:
@@ -215,14 +214,14 @@ def parse_args(argv=None):
 
 
 def base_overrides(args) -> dict:
-    from qsgrpo.config import parse_yaml  # as the CLI reads --set
+    from qsgrpo.cli import parse_overrides
 
     base = {"policy.preset": args.preset, "iterations": args.iterations, "evaluate": False,
             "data.samples_per_iteration": args.samples_per_iteration, "data.max_hard_samples": args.max_hard,
             "checkpoint_every": args.eval_every or args.iterations}
     if args.cache_dir:
         base["policy.cache_dir"] = args.cache_dir
-    base.update({k: parse_yaml(v) for k, _, v in (p.partition("=") for p in args.set)})
+    base.update(parse_overrides(args.set))
     return base
 
 

@@ -16,7 +16,9 @@ import sys
 import yaml
 
 
-def _overrides(pairs: list[str]) -> dict:
+def parse_overrides(pairs: list[str]) -> dict:
+    """`--set key=value` pairs -> {dotted key: value}, as every command line here reads them (the
+    benches' `--set` and `--variant` too)."""
     from qsgrpo.config import parse_yaml
 
     out = {}
@@ -66,7 +68,7 @@ def _job(args):
     from qsgrpo.config import load_config
 
     try:
-        return load_config(args.config, _overrides(args.set))
+        return load_config(args.config, parse_overrides(args.set))
     except ValidationError as err:
         for e in err.errors():
             print(f"config error at {'.'.join(str(p) for p in e['loc'])}: {e['msg']}", file=sys.stderr)

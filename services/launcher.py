@@ -305,26 +305,27 @@ class JobService:
         (registry.OutDirTaken if another job's), and start its driver."""
         record = self.registry.create(config.model_dump(mode="json"), config.name, config.iterations, job_id,
                                       out_dir=config.out_dir)
-        return self._launch(record, attempt=1, resume=False)
+        self._launch(record, attempt=1, resume=False)  # False only if cancelled meanwhile, as the record says
+        return self.registry.get(record.id)
 
-    def _launch(self, record: JobRecord, attempt: int, resume: bool) -> JobRecord:
-        """Claim `attempt` and start its driver. The claim is one step that holds only while the job is
-        queued, unlaunched and at the attempt before: a cancel (and perhaps another resume) that came
-        in since the job was queued leaves nothing for this call to launch, and two resumes that
-        raced for one attempt start one driver, not two under one submission id."""
+    def _launch(self, record: JobRecord, attempt: int, resume: bool) -> bool:
+        """Claim `attempt` and start its driver; False if the claim failed. The claim is one step that
+        holds only while the job is queued, unlaunched and at the attempt before: a cancel (and perhaps
+        another resume) that came in since the job was queued leaves nothing for this call to launch,
+        and two resumes that raced for one attempt start one driver, not two under one submission id."""
         sid = submission_id(record, attempt)
         claimed = self.registry.transition(record.id, ["queued"], "queued",
                                            where={"attempts": attempt - 1, "submission_id": None},
                                            submission_id=sid, attempts=attempt, resume=resume)
         if not claimed:
-            return self.registry.get(record.id)
+            return False
         try:
             self.launcher.submit(record.id, sid, resume=resume, name=record.name)
         except LaunchError as exc:  # fails this attempt only (not one a cancel and resume put there meanwhile)
             self.registry.transition(record.id, ["queued"], "failed", where={"submission_id": sid}, error=str(exc),
                                      finished_at=time.time())
             raise
-        return self.registry.get(record.id)
+        return True
 
     def get(self, job_id: str) -> JobRecord:
         return self.refresh(self.registry.get(job_id))
@@ -396,9 +397,14 @@ class JobService:
             raise JobConflict(f"job {job_id} is {record.state}; only failed or cancelled jobs resume")
         # The old submission id goes in the same step: until _launch records the new one, a concurrent
         # refresh would otherwise see the old, finished driver and fail the job it just requeued.
+        # ... and only from the attempt this call read: a resume that read the job before another one
+        # ran (and failed) would otherwise requeue it for an attempt it then cannot claim.
         requeued = self.registry.transition(
-            job_id, list(RESUMABLE_STATES), "queued", cancel_requested=False, error=None,
-            summary=None, finished_at=None, started_at=None, driver_pid=None, submission_id=None)
+            job_id, list(RESUMABLE_STATES), "queued", where={"attempts": record.attempts}, cancel_requested=False,
+            error=None, summary=None, finished_at=None, started_at=None, driver_pid=None, submission_id=None)
         if not requeued:
             raise JobConflict(f"job {job_id} changed state; try again")
-        return self._launch(record, attempt=record.attempts + 1, resume=True)
+        if not self._launch(record, attempt=record.attempts + 1, resume=True):
+            raise JobConflict(f"job {job_id} was cancelled or resumed again before this resume launched it; "
+                              "it is now " + self.registry.get(job_id).state)
+        return self.registry.get(job_id)

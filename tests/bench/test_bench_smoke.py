@@ -452,9 +452,10 @@ def test_variant_parsing_and_run_specs():
     for bad in ("no colon", ":search.k=12", "t:search.k"):
         with pytest.raises(ValueError, match="--variant"):
             experiment.parse_variant(bad)
-    # values read as the CLI's --set reads them (YAML's core schema), not as YAML 1.1
-    assert experiment.parse_variant("t:search.k=010,optim.lr=1e-6,search.expansion=on")["overrides"] == \
-        {"search.k": 10, "optim.lr": 1e-6, "search.expansion": "on"}
+    # values read as the CLI's --set reads them (qsgrpo.cli.parse_overrides): YAML's core schema, not
+    # YAML 1.1, and a text field's value as written
+    assert experiment.parse_variant("t:search.k=010,optim.lr=1e-6,name=2024,policy.cache_dir=runs/x #3")["overrides"] \
+        == {"search.k": 10, "optim.lr": 1e-6, "name": "2024", "policy.cache_dir": "runs/x #3"}
     specs = experiment.run_specs([0, 1], 2.05, 1.6, [v])
     assert [(s["tag"], s["seed"]) for s in specs[:4]] == [("grpo", 0), ("qs_grpo d=2.05", 0), ("qs_grpo d=1.6", 0),
                                                           ("qs_grpo K=12 B=4", 0)]

@@ -44,6 +44,8 @@ def empty_local_ray(timeout_s: float = 60.0) -> None:
     import ray
     from ray.util.placement_group import PlacementGroup, remove_placement_group
 
+    from services.ray_backend import JobPlacement
+
     for name in ray.util.list_named_actors():
         try:
             ray.kill(ray.get_actor(name))
@@ -51,7 +53,10 @@ def empty_local_ray(timeout_s: float = 60.0) -> None:
             pass
     for group_id, group in ray.util.placement_group_table().items():
         if group["state"] != "REMOVED":
-            remove_placement_group(PlacementGroup(ray.PlacementGroupID(bytes.fromhex(group_id))))
+            left = PlacementGroup(ray.PlacementGroupID(bytes.fromhex(group_id)))
+            if group["state"] != "CREATED":  # let a reservation in flight finish (JobPlacement.remove)
+                left.wait(JobPlacement.SETTLE_S)
+            remove_placement_group(left)
     deadline = time.monotonic() + timeout_s
     while ray.available_resources().get("CPU", 0.0) < LOCAL_RAY_CPUS:
         assert time.monotonic() < deadline, f"the local Ray still holds CPUs: {ray.available_resources()}"

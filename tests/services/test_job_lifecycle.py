@@ -352,12 +352,41 @@ def test_a_cancel_and_resume_before_a_resumes_launch_give_one_driver_per_attempt
         return done
 
     service.registry.transition = requeue_then_let_others_in
-    service.resume(job.id)  # A
+    with pytest.raises(JobConflict, match="cancelled or resumed again before this resume launched it; it is now queued"):
+        service.resume(job.id)  # A: its attempt went to B
     service.registry.transition = transition
     now = service.registry.get(job.id)
     sid = f"qsgrpo-raced-{job.id}-2"
     assert raced and service.launcher.submitted == [(job.id, f"qsgrpo-raced-{job.id}-1", False), (job.id, sid, True)]
     assert (now.state, now.submission_id, now.attempts, now.cancel_requested) == ("queued", sid, 2, False)
+
+
+def test_a_resume_that_read_the_job_before_another_resume_ran_is_refused_not_left_queued(service):
+    """Resume A reads the failed job (attempt 1); resume B runs whole meanwhile and its launch fails
+    (attempt 2, failed again). A's requeue then took the job, but its claim of attempt 2 could not
+    hold: the job sat queued with nothing launched until the queued grace failed it as never
+    submitted. The requeue now holds only from the attempt A read: A is a conflict, the job stays
+    failed and resumable."""
+    job = _submit(service, "stale")
+    service.registry.transition(job.id, ["queued"], "failed", error="driver exit code 1")
+    transition = service.registry.transition
+    raced = []
+
+    def b_runs_before_a_requeues(job_id, from_states, to_state, **kwargs):
+        if to_state == "queued" and set(from_states) == {"failed", "cancelled"} and not raced:
+            raced.append(True)
+            service.launcher.fail_next = True
+            with pytest.raises(LaunchError):
+                service.resume(job_id)  # B
+        return transition(job_id, from_states, to_state, **kwargs)
+
+    service.registry.transition = b_runs_before_a_requeues
+    with pytest.raises(JobConflict, match="changed state; try again"):
+        service.resume(job.id)  # A
+    service.registry.transition = transition
+    now = service.registry.get(job.id)
+    assert raced and (now.state, now.attempts, now.error) == ("failed", 2, "cluster full")
+    assert service.resume(job.id).submission_id == f"qsgrpo-stale-{job.id}-3"
 
 
 def test_a_job_cancelled_before_its_first_launch_is_not_launched(service):
