@@ -192,7 +192,7 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
     if takes_keyword(train, "on_resume"):
         callbacks["on_resume"] = lambda step: registry.drop_steps_after(job_id, step)
     try:
-        return _train_and_record(registry, job_id, train, config, resume, callbacks)
+        return _train_and_record(registry, job_id, train, config, resume, callbacks, where)
     finally:
         if metrics_sink is not None and recorded:
             metrics_sink.flush()
@@ -209,24 +209,28 @@ def takes_keyword(fn: Callable, name: str) -> bool:
 
 
 def _train_and_record(registry: JobRegistry, job_id: str, train: TrainFn, config: JobConfig, resume: bool,
-                      callbacks: dict[str, Callable]) -> int:
-    """`train`, then its end state in the registry; the exit code."""
+                      callbacks: dict[str, Callable], where: dict | None = None) -> int:
+    """`train`, then its end state in the registry, only while the job holds `where` (this driver's
+    submission: an attempt the service has given up on and replaced must not end its successor); the
+    exit code."""
     try:
         with sigterm_as_exit():
             summary = train(config, resume=resume, **callbacks)
     except BaseException as exc:  # noqa: BLE001 - every way out is recorded, SystemExit included
         log.error("job %s failed:\n%s", job_id, traceback.format_exc())
         if persist("the cancel flag", lambda: registry.cancel_requested(job_id)):
-            persist("the cancel", lambda: registry.transition(job_id, ["running"], "cancelled", finished_at=time.time()))
+            persist("the cancel", lambda: registry.transition(job_id, ["running"], "cancelled", where=where,
+                                                              finished_at=time.time()))
             return 0
         error = error_text(exc)
-        persist("the failure", lambda: registry.transition(job_id, ["running"], "failed", error=error,
+        persist("the failure", lambda: registry.transition(job_id, ["running"], "failed", where=where, error=error,
                                                            finished_at=time.time()))
         return 1
     summary = jsonable(dict(summary or {}))
     state = "cancelled" if summary.get("state") == "cancelled" else "succeeded"
-    persist("the result", lambda: registry.transition(job_id, ["running"], state, summary=summary,
-                                                      finished_at=time.time()))
+    if not persist("the result", lambda: registry.transition(job_id, ["running"], state, where=where, summary=summary,
+                                                             finished_at=time.time())):
+        log.warning("job %s is no longer this driver's (%s); its result is not recorded", job_id, where)
     return 0
 
 

@@ -9,9 +9,9 @@
   `cancelled` at once; `force=True` also stops a running driver (SIGTERM; the driver records it).
 - resume: a `failed` or `cancelled` job is re-queued and re-submitted with `--resume`, which
   continues from the last checkpoint in its `out_dir`; each submission gets a fresh, readable id
-  `qsgrpo-<name>-<job id>-<attempt>`. A launch first claims its attempt in the registry, in one
-  step, from the attempt before it; a job cancelled before its launch was recorded, or resumed
-  again meanwhile, is not launched by the earlier call (one driver per attempt).
+  `qsgrpo-<name>-<job id>-<attempt>`. The requeue claims the next attempt in the same step, only
+  from the attempt the resume read: two resumes that race get one attempt between them (the other
+  is a conflict), and a cancel before the driver starts leaves that driver nothing to run.
 - refresh: a job the registry calls active whose driver the launcher reports finished (killed,
   crashed before recording a result) is marked `failed` (or `cancelled` if a cancel was asked for),
   so a dead driver never leaves a job `running` forever. So is a `running` job whose submission
@@ -305,27 +305,24 @@ class JobService:
         (registry.OutDirTaken if another job's), and start its driver."""
         record = self.registry.create(config.model_dump(mode="json"), config.name, config.iterations, job_id,
                                       out_dir=config.out_dir)
-        self._launch(record, attempt=1, resume=False)  # False only if cancelled meanwhile, as the record says
+        # Attempt 1 is claimed in one step, while the job is still queued and unlaunched: a cancel since
+        # its registration leaves it cancelled and not launched.
+        sid = submission_id(record, 1)
+        if self.registry.transition(record.id, ["queued"], "queued", where={"attempts": 0, "submission_id": None},
+                                    submission_id=sid, attempts=1, resume=False):
+            self._start(record, sid, resume=False)
         return self.registry.get(record.id)
 
-    def _launch(self, record: JobRecord, attempt: int, resume: bool) -> bool:
-        """Claim `attempt` and start its driver; False if the claim failed. The claim is one step that
-        holds only while the job is queued, unlaunched and at the attempt before: a cancel (and perhaps
-        another resume) that came in since the job was queued leaves nothing for this call to launch,
-        and two resumes that raced for one attempt start one driver, not two under one submission id."""
-        sid = submission_id(record, attempt)
-        claimed = self.registry.transition(record.id, ["queued"], "queued",
-                                           where={"attempts": attempt - 1, "submission_id": None},
-                                           submission_id=sid, attempts=attempt, resume=resume)
-        if not claimed:
-            return False
+    def _start(self, record: JobRecord, sid: str, resume: bool) -> None:
+        """Start the driver of submission `sid`, which the record already names; a failed launch fails
+        that attempt only. A cancel between the record and the start leaves the driver nothing to do:
+        it starts only while the job is queued under `sid` (services/driver.py)."""
         try:
             self.launcher.submit(record.id, sid, resume=resume, name=record.name)
         except LaunchError as exc:  # fails this attempt only (not one a cancel and resume put there meanwhile)
             self.registry.transition(record.id, ["queued"], "failed", where={"submission_id": sid}, error=str(exc),
                                      finished_at=time.time())
             raise
-        return True
 
     def get(self, job_id: str) -> JobRecord:
         return self.refresh(self.registry.get(job_id))
@@ -367,14 +364,14 @@ class JobService:
 
     def _end(self, record: JobRecord, error: str, where: dict) -> JobRecord:
         """`failed` with `error` (`cancelled` if a cancel was asked for), iff the record is still in its
-        state and holds the values of `where` (it is still the attempt that was judged)."""
-        fields = {"finished_at": time.time()}
-        if record.cancel_requested:
-            target = "cancelled"
-        else:
-            target = "failed"
-            fields["error"] = error[:MAX_ERROR_CHARS]  # Ray's message carries up to 20,000 characters of log
-        self.registry.transition(record.id, [record.state], target, where=where, **fields)
+        state and holds the values of `where` (it is still the attempt that was judged). The cancel flag
+        is read in the same step, not from `record`: a listing's copy may predate a cancel."""
+        now = time.time()
+        if not self.registry.transition(record.id, [record.state], "cancelled",
+                                        where={**where, "cancel_requested": True}, finished_at=now):
+            # Ray's message carries up to 20,000 characters of log
+            self.registry.transition(record.id, [record.state], "failed", where={**where, "cancel_requested": False},
+                                     error=error[:MAX_ERROR_CHARS], finished_at=now)
         return self.registry.get(record.id)
 
     def cancel(self, job_id: str, force: bool = False) -> JobRecord:
@@ -382,6 +379,7 @@ class JobService:
         if record.state not in ACTIVE_STATES:
             raise JobConflict(f"job {job_id} is already {record.state}")
         self.registry.request_cancel(job_id)
+        record = self.registry.get(job_id)  # the attempt the flag reached (a resume may have come since the read)
         if record.submission_id is not None and (record.state == "queued" or force):
             try:
                 self.launcher.stop(record.submission_id, driver_pid=record.driver_pid)
@@ -395,16 +393,17 @@ class JobService:
         record = self.get(job_id)
         if record.state not in RESUMABLE_STATES:
             raise JobConflict(f"job {job_id} is {record.state}; only failed or cancelled jobs resume")
-        # The old submission id goes in the same step: until _launch records the new one, a concurrent
-        # refresh would otherwise see the old, finished driver and fail the job it just requeued.
-        # ... and only from the attempt this call read: a resume that read the job before another one
-        # ran (and failed) would otherwise requeue it for an attempt it then cannot claim.
+        # One step requeues the job and claims its next attempt, under the new submission id (a refresh
+        # in between would otherwise judge the job by the old, finished driver), and only from the
+        # attempt this call read: of two resumes, or a resume that read the job before another resume
+        # ran, one gets the attempt and the other a conflict, with nothing changed.
+        attempt = record.attempts + 1
+        sid = submission_id(record, attempt)
         requeued = self.registry.transition(
-            job_id, list(RESUMABLE_STATES), "queued", where={"attempts": record.attempts}, cancel_requested=False,
-            error=None, summary=None, finished_at=None, started_at=None, driver_pid=None, submission_id=None)
+            job_id, list(RESUMABLE_STATES), "queued", where={"attempts": record.attempts}, attempts=attempt,
+            submission_id=sid, resume=True, cancel_requested=False, error=None, summary=None, finished_at=None,
+            started_at=None, driver_pid=None)
         if not requeued:
             raise JobConflict(f"job {job_id} changed state; try again")
-        if not self._launch(record, attempt=record.attempts + 1, resume=True):
-            raise JobConflict(f"job {job_id} was cancelled or resumed again before this resume launched it; "
-                              "it is now " + self.registry.get(job_id).state)
+        self._start(record, sid, resume=True)
         return self.registry.get(job_id)

@@ -136,6 +136,32 @@ def test_an_earlier_attempts_driver_starting_late_leaves_the_resumed_job_to_its_
     assert runs == [True] and service.registry.get(job.id).state == "succeeded"
 
 
+@pytest.mark.parametrize("ending", ["returns", "raises"])
+def test_a_replaced_attempts_driver_does_not_end_its_successor(service, redis_server, ending):
+    """The service gave up on attempt 1 while its driver still ran (the cluster had no record of it),
+    and a resume started attempt 2. Attempt 1's driver then ended and recorded its end over attempt
+    2's run: the job read `succeeded` (or `failed`) while attempt 2 trained. A driver's end now holds
+    only while the job is its own submission."""
+    from services.driver import run_job
+
+    job = _submit(service, "replaced")
+    first = job.submission_id
+
+    def train(config, *, resume, on_iteration, should_stop):
+        service.launcher.status_of[first] = DriverStatus("UNKNOWN", False, "no record of it")
+        assert service.get(job.id).state == "failed"  # refreshed: a running job the cluster has no record of
+        second = service.resume(job.id).submission_id
+        assert service.registry.transition(job.id, ["queued"], "running", where={"submission_id": second})
+        if ending == "raises":
+            raise RuntimeError("attempt 1 died late")
+        return {"state": "succeeded", "attempt": 1}
+
+    run_job(service.registry, job.id, train, resume=False, redis_url=redis_server, submission_id=first)
+    now = service.registry.get(job.id)
+    assert (now.state, now.submission_id, now.summary, now.error) == \
+        ("running", f"qsgrpo-replaced-{job.id}-2", None, None)
+
+
 def test_a_resumed_driver_drops_the_series_steps_its_checkpoint_throws_away(service, redis_server):
     """Attempt 1 recorded steps 1-4 and died; its last checkpoint was step 2, so the resumed run redoes
     3 and 4 (metrics.jsonl is cut back the same way, qsgrpo.loop.resume_step). Before, the series
@@ -333,11 +359,11 @@ def test_a_launch_failure_fails_only_its_own_attempt(service):
 
 
 def test_a_cancel_and_resume_before_a_resumes_launch_give_one_driver_per_attempt(service):
-    """Resume A re-queues the job; before A records its launch, a cancel (the job is queued with no
-    submission, so it is cancelled at once) and resume B arrive. A and B each launched attempt 2:
-    two drivers under one submission id, training into one out_dir. An attempt's launch is now
-    claimed in one step with the attempt before it, so one of them launches it and the other
-    launches nothing."""
+    """Resume A re-queues the job; before A starts its driver, a cancel and resume B arrive. A and B
+    each launched attempt 2: two drivers under one submission id, training into one out_dir. The
+    requeue now claims the attempt in the same step: A's is attempt 2, which the cancel ends before
+    its driver starts (that driver finds the job no longer its own and runs nothing), and B's is
+    attempt 3."""
     job = _submit(service, "raced")
     service.cancel(job.id)
     transition = service.registry.transition
@@ -347,46 +373,53 @@ def test_a_cancel_and_resume_before_a_resumes_launch_give_one_driver_per_attempt
         done = transition(job_id, from_states, to_state, **kwargs)
         if to_state == "queued" and set(from_states) == {"failed", "cancelled"} and not raced:
             raced.append(True)
-            assert service.cancel(job_id).state == "cancelled"  # queued, not yet launched: at once
+            assert service.cancel(job_id).state == "cancelled"  # queued, driver not started: at once
             service.resume(job_id)  # B, all of it, before A goes on
         return done
 
     service.registry.transition = requeue_then_let_others_in
-    with pytest.raises(JobConflict, match="cancelled or resumed again before this resume launched it; it is now queued"):
-        service.resume(job.id)  # A: its attempt went to B
+    service.resume(job.id)  # A
     service.registry.transition = transition
+    sid = [f"qsgrpo-raced-{job.id}-{attempt}" for attempt in (1, 2, 3)]
+    assert raced and [s for _, s, _ in service.launcher.submitted] == [sid[0], sid[2], sid[1]]
+    assert service.launcher.stopped == [sid[0], sid[1]]  # the two cancels, each of the attempt it met
     now = service.registry.get(job.id)
-    sid = f"qsgrpo-raced-{job.id}-2"
-    assert raced and service.launcher.submitted == [(job.id, f"qsgrpo-raced-{job.id}-1", False), (job.id, sid, True)]
-    assert (now.state, now.submission_id, now.attempts, now.cancel_requested) == ("queued", sid, 2, False)
+    assert (now.state, now.submission_id, now.attempts, now.cancel_requested) == ("queued", sid[2], 3, False)
+    # what each driver does first (services/driver.py): only attempt 3's may run the job
+    assert not service.registry.transition(job.id, ["queued"], "running", where={"submission_id": sid[1]})
+    assert service.registry.transition(job.id, ["queued"], "running", where={"submission_id": sid[2]})
 
 
-def test_a_resume_that_read_the_job_before_another_resume_ran_is_refused_not_left_queued(service):
-    """Resume A reads the failed job (attempt 1); resume B runs whole meanwhile and its launch fails
-    (attempt 2, failed again). A's requeue then took the job, but its claim of attempt 2 could not
-    hold: the job sat queued with nothing launched until the queued grace failed it as never
-    submitted. The requeue now holds only from the attempt A read: A is a conflict, the job stays
-    failed and resumable."""
-    job = _submit(service, "stale")
-    service.registry.transition(job.id, ["queued"], "failed", error="driver exit code 1")
-    transition = service.registry.transition
-    raced = []
+def test_a_listings_copy_from_before_a_cancel_ends_the_job_cancelled_not_failed(service):
+    """GET /jobs reads its page, then asks about each job in turn. A force cancel in between stops a
+    job's driver; the page's copy, without the cancel flag, ended the job `failed`. The flag is now
+    read in the same step as the end."""
+    job = _submit(service, "flagged")
+    service.registry.transition(job.id, ["queued"], "running", driver_pid=111)
+    page_copy = service.registry.get(job.id)
+    service.cancel(job.id, force=True)  # the driver is stopped (and dies before it records its end)
+    assert service.launcher.stopped == [job.submission_id]
+    after = service.refresh(page_copy)
+    assert (after.state, after.error, after.cancel_requested) == ("cancelled", None, True)
 
-    def b_runs_before_a_requeues(job_id, from_states, to_state, **kwargs):
-        if to_state == "queued" and set(from_states) == {"failed", "cancelled"} and not raced:
-            raced.append(True)
-            service.launcher.fail_next = True
-            with pytest.raises(LaunchError):
-                service.resume(job_id)  # B
-        return transition(job_id, from_states, to_state, **kwargs)
 
-    service.registry.transition = b_runs_before_a_requeues
-    with pytest.raises(JobConflict, match="changed state; try again"):
-        service.resume(job.id)  # A
-    service.registry.transition = transition
-    now = service.registry.get(job.id)
-    assert raced and (now.state, now.attempts, now.error) == ("failed", 2, "cluster full")
-    assert service.resume(job.id).submission_id == f"qsgrpo-stale-{job.id}-3"
+def test_a_force_cancel_stops_the_attempt_it_flags_not_the_one_it_read(service):
+    """Cancel reads attempt 1 running; before it acts, attempt 1 fails and a resume starts attempt 2.
+    The cancel stopped attempt 1's (gone) driver and left attempt 2 to the flag alone."""
+    job = _submit(service, "moved-on")
+    service.registry.transition(job.id, ["queued"], "running", driver_pid=111)
+    request_cancel = service.registry.request_cancel
+
+    def attempt_2_runs_first(job_id):
+        service.registry.transition(job_id, ["running"], "failed", error="driver exit code 1")
+        second = service.resume(job_id)
+        service.registry.transition(job_id, ["queued"], "running", where={"submission_id": second.submission_id},
+                                    driver_pid=222)
+        request_cancel(job_id)
+
+    service.registry.request_cancel = attempt_2_runs_first
+    service.cancel(job.id, force=True)
+    assert service.launcher.stopped == [f"qsgrpo-moved-on-{job.id}-2"]
 
 
 def test_a_job_cancelled_before_its_first_launch_is_not_launched(service):
