@@ -175,7 +175,15 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
 
     recorded: list[int] = []
 
+    def replaced() -> bool:
+        """Whether the job has moved on to another submission (the service gave up on this driver and
+        resumed the job): this driver then records nothing more and stops at the next iteration."""
+        return submission_id is not None and registry.get(job_id).submission_id != submission_id
+
     def on_iteration(step: int, metrics: dict[str, Any]) -> None:
+        if replaced():
+            log.warning("job %s is no longer submission %s's; step %d is not recorded", job_id, submission_id, step)
+            return
         # The first step this driver records drops any later ones: a resume redoes them from its checkpoint.
         registry.record_iteration(job_id, step, metrics, drop_later=not recorded)
         recorded.append(step)
@@ -186,7 +194,7 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
                 log.exception("Ray metrics emit failed at step %d", step)
 
     def should_stop() -> bool:
-        return registry.cancel_requested(job_id)
+        return registry.cancel_requested(job_id) or replaced()
 
     callbacks: dict[str, Callable] = {"on_iteration": on_iteration, "should_stop": should_stop}
     if takes_keyword(train, "on_resume"):

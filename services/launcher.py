@@ -379,14 +379,19 @@ class JobService:
         if record.state not in ACTIVE_STATES:
             raise JobConflict(f"job {job_id} is already {record.state}")
         self.registry.request_cancel(job_id)
-        record = self.registry.get(job_id)  # the attempt the flag reached (a resume may have come since the read)
+        # The attempt the flag reached (a resume may have come since the read), and only while the flag
+        # stands: an attempt that ended on it and a resume after (which clears it) leave nothing to stop.
+        record = self.registry.get(job_id)
+        if not record.cancel_requested or record.state not in ACTIVE_STATES:
+            return record
         if record.submission_id is not None and (record.state == "queued" or force):
             try:
                 self.launcher.stop(record.submission_id, driver_pid=record.driver_pid)
             except Exception as exc:  # the flag still stops it at the next iteration
                 log.warning("could not stop %s: %s", record.submission_id, exc)
         if record.state == "queued":
-            self.registry.transition(job_id, ["queued"], "cancelled", finished_at=time.time())
+            self.registry.transition(job_id, ["queued"], "cancelled", finished_at=time.time(),
+                                     where={"cancel_requested": True, "submission_id": record.submission_id})
         return self.registry.get(job_id)
 
     def resume(self, job_id: str) -> JobRecord:

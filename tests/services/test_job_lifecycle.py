@@ -99,14 +99,16 @@ def test_a_read_between_requeue_and_relaunch_does_not_fail_the_resumed_job(servi
     service.registry.transition(job.id, ["queued"], "running")
     service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "exit code -9")
     assert service.get(job.id).state == "failed"
-    record_launch = service.registry.update
+    launch = service.launcher.submit
+    seen = []
 
-    def update_after_a_concurrent_get(job_id, **fields):  # a GET /jobs/{id} lands in the gap
-        service.get(job_id)
-        record_launch(job_id, **fields)
+    def launch_after_a_concurrent_get(job_id, submission_id, **kwargs):  # a GET /jobs/{id} lands in the gap
+        seen.append(service.get(job_id).state)
+        launch(job_id, submission_id, **kwargs)
 
-    service.registry.update = update_after_a_concurrent_get
+    service.launcher.submit = launch_after_a_concurrent_get
     resumed = service.resume(job.id)
+    assert seen == ["queued"]
     assert (resumed.state, resumed.submission_id, resumed.error) == ("queued", f"qsgrpo-racy-{job.id}-2", None)
 
 
@@ -140,18 +142,24 @@ def test_an_earlier_attempts_driver_starting_late_leaves_the_resumed_job_to_its_
 def test_a_replaced_attempts_driver_does_not_end_its_successor(service, redis_server, ending):
     """The service gave up on attempt 1 while its driver still ran (the cluster had no record of it),
     and a resume started attempt 2. Attempt 1's driver then ended and recorded its end over attempt
-    2's run: the job read `succeeded` (or `failed`) while attempt 2 trained. A driver's end now holds
-    only while the job is its own submission."""
+    2's run: the job read `succeeded` (or `failed`) while attempt 2 trained, and its iterations went
+    into attempt 2's series. A driver now records its iterations and its end only while the job is
+    its own submission, and stops at the next iteration once it is not."""
     from services.driver import run_job
 
     job = _submit(service, "replaced")
     first = job.submission_id
 
     def train(config, *, resume, on_iteration, should_stop):
+        on_iteration(1, {"attempt": 1})
+        assert not should_stop()
         service.launcher.status_of[first] = DriverStatus("UNKNOWN", False, "no record of it")
         assert service.get(job.id).state == "failed"  # refreshed: a running job the cluster has no record of
         second = service.resume(job.id).submission_id
         assert service.registry.transition(job.id, ["queued"], "running", where={"submission_id": second})
+        service.registry.record_iteration(job.id, 1, {"attempt": 2}, drop_later=True)  # attempt 2's first step
+        on_iteration(2, {"attempt": 1})  # not recorded, and attempt 1 stops at once
+        assert should_stop()
         if ending == "raises":
             raise RuntimeError("attempt 1 died late")
         return {"state": "succeeded", "attempt": 1}
@@ -160,6 +168,7 @@ def test_a_replaced_attempts_driver_does_not_end_its_successor(service, redis_se
     now = service.registry.get(job.id)
     assert (now.state, now.submission_id, now.summary, now.error) == \
         ("running", f"qsgrpo-replaced-{job.id}-2", None, None)
+    assert [(e["step"], e["attempt"]) for e in service.registry.metrics(job.id)] == [(1, 2)] and now.step == 1
 
 
 def test_a_resumed_driver_drops_the_series_steps_its_checkpoint_throws_away(service, redis_server):
@@ -420,6 +429,28 @@ def test_a_force_cancel_stops_the_attempt_it_flags_not_the_one_it_read(service):
     service.registry.request_cancel = attempt_2_runs_first
     service.cancel(job.id, force=True)
     assert service.launcher.stopped == [f"qsgrpo-moved-on-{job.id}-2"]
+
+
+def test_a_cancel_whose_attempt_ended_before_it_acted_leaves_the_next_attempt_alone(service):
+    """Cancel flags running attempt 1; its driver sees the flag and ends `cancelled`; a resume (which
+    clears the flag) starts attempt 2; only then does the cancel act. It force-stopped attempt 2,
+    which no cancel had reached, and the job ended `failed`. A cancel now acts only while its flag
+    stands."""
+    job = _submit(service, "overtaken")
+    service.registry.transition(job.id, ["queued"], "running", driver_pid=111)
+    request_cancel = service.registry.request_cancel
+
+    def flag_then_attempt_1_ends_and_2_starts(job_id):
+        request_cancel(job_id)
+        service.registry.transition(job_id, ["running"], "cancelled")  # attempt 1's driver, on the flag
+        second = service.resume(job_id)
+        service.registry.transition(job_id, ["queued"], "running", where={"submission_id": second.submission_id},
+                                    driver_pid=222)
+
+    service.registry.request_cancel = flag_then_attempt_1_ends_and_2_starts
+    after = service.cancel(job.id, force=True)
+    assert service.launcher.stopped == []
+    assert (after.state, after.submission_id, after.cancel_requested) == ("running", f"qsgrpo-overtaken-{job.id}-2", False)
 
 
 def test_a_job_cancelled_before_its_first_launch_is_not_launched(service):
