@@ -126,8 +126,7 @@ def cancel_job(job_id: JobId, jobs: JobsDep,
 
 @jobs_router.post("/{job_id}/resume", response_model=JobDetail,
                   responses={404: {"description": "No such job"},
-                             409: {"description": "Not resumable, or another request changed the job first "
-                                                  "(a cancel, or another resume)"},
+                             409: {"description": "Not resumable, or another resume took the job first"},
                              503: {"description": "Cannot launch"}})
 def resume_job(job_id: JobId, jobs: JobsDep) -> JobDetail:
     return JobDetail.of(jobs.resume(job_id))
