@@ -9,7 +9,7 @@ import uuid
 import pytest
 
 from qsgrpo.config import JobConfig
-from services.launcher import DriverStatus, JobConflict, JobService, LaunchError
+from services.launcher import RESUMABLE_STATES, DriverStatus, JobConflict, JobService, LaunchError
 from services.registry import JobRegistry
 
 
@@ -40,6 +40,11 @@ def service(redis_server):
     registry = JobRegistry.from_url(redis_server, prefix=f"life-{uuid.uuid4().hex[:8]}")
     yield JobService(registry, ScriptedLauncher())
     registry.close()
+
+
+def is_requeue(from_states, to_state) -> bool:
+    """Whether a registry transition is a resume's requeue (`JobService.resume`)."""
+    return to_state == "queued" and set(from_states) == RESUMABLE_STATES
 
 
 def _submit(service: JobService, name: str = "job"):
@@ -380,7 +385,7 @@ def test_a_cancel_and_resume_before_a_resumes_launch_give_one_driver_per_attempt
 
     def requeue_then_let_others_in(job_id, from_states, to_state, **kwargs):
         done = transition(job_id, from_states, to_state, **kwargs)
-        if to_state == "queued" and set(from_states) == {"failed", "cancelled"} and not raced:
+        if is_requeue(from_states, to_state) and not raced:
             raced.append(True)
             assert service.cancel(job_id).state == "cancelled"  # queued, driver not started: at once
             service.resume(job_id)  # B, all of it, before A goes on
@@ -451,6 +456,34 @@ def test_a_cancel_whose_attempt_ended_before_it_acted_leaves_the_next_attempt_al
     after = service.cancel(job.id, force=True)
     assert service.launcher.stopped == []
     assert (after.state, after.submission_id, after.cancel_requested) == ("running", f"qsgrpo-overtaken-{job.id}-2", False)
+
+
+def test_a_resume_that_read_the_job_before_another_resume_ran_is_refused_not_left_queued(service):
+    """Resume A reads the failed job (attempt 1); resume B runs whole meanwhile and its launch fails
+    (attempt 2, failed again). A's requeue then took the job for an attempt it could not claim: the
+    job sat queued with nothing launched until the queued grace failed it as never submitted. The
+    requeue now holds only from the attempt A read: A is a conflict, the job stays failed and
+    resumable."""
+    job = _submit(service, "stale")
+    service.registry.transition(job.id, ["queued"], "failed", error="driver exit code 1")
+    transition = service.registry.transition
+    raced = []
+
+    def b_runs_before_a_requeues(job_id, from_states, to_state, **kwargs):
+        if is_requeue(from_states, to_state) and not raced:
+            raced.append(True)
+            service.launcher.fail_next = True
+            with pytest.raises(LaunchError):
+                service.resume(job_id)  # B
+        return transition(job_id, from_states, to_state, **kwargs)
+
+    service.registry.transition = b_runs_before_a_requeues
+    with pytest.raises(JobConflict, match="changed state; try again"):
+        service.resume(job.id)  # A
+    service.registry.transition = transition
+    now = service.registry.get(job.id)
+    assert raced and (now.state, now.attempts, now.error) == ("failed", 2, "cluster full")
+    assert service.resume(job.id).submission_id == f"qsgrpo-stale-{job.id}-3"
 
 
 def test_a_job_cancelled_before_its_first_launch_is_not_launched(service):
