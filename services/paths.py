@@ -21,7 +21,8 @@ the route can answer 422 naming the field. Rules:
 - `policy.cache_dir`: where the toy policy is to be built (no `policy.model_path`), its
   `<cache_dir>/<preset>` must be a toy build (whole, or what a build that replaced it left) or not
   exist (`PolicyConfig.foreign_build_dir`): a build deletes what it finds there before moving
-  itself in, which was once another job's out_dir (found by review). The driver refuses it too, for a directory made after submission.
+  itself in, which was once another job's out_dir (found by review). The driver refuses it too,
+  for a directory made after submission.
 - `buffer.url` may not be chosen by the body: a job's Redis buffer uses the service's own Redis
   (the driver fills it in from its settings), so a body cannot make the service dial elsewhere.
 - `buffer.backend` left unset becomes `redis`: a service job's buffer lives in the service's Redis

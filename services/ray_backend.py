@@ -116,8 +116,6 @@ class JobPlacement:
     group belongs to the driver: Ray removes it (and the actors in it) when the driver exits;
     `remove()` does so at once (a driver that runs several jobs in one process)."""
 
-    SETTLE_S = 2.0  # a reservation in flight, of a group that fits, finishes well within this
-
     def __init__(self, job: JobConfig, prefix: str):
         from ray.util import placement_group
 
@@ -157,21 +155,29 @@ class JobPlacement:
         return {"scheduling_strategy": PlacementGroupSchedulingStrategy(self.group, placement_group_bundle_index=slot)}
 
     def remove(self) -> None:
-        """Remove the group and the actors in it. Ray (2.60) leaks a group's bundles when it is removed
-        while they are being reserved: their resources stay taken for the cluster's life, and a later
-        group that needs them never places (measured on a busy local Ray of 2 CPUs: a leak of 1.25
-        CPUs within 16-28 create-then-remove cycles of a group that fits, each time;
-        tests/services/test_ray_placement.py). So a group not known to be placed first gets
-        `SETTLE_S` to finish a reservation in flight. A group that does not fit stays queued and
-        costs the wait in full before its removal."""
+        """Remove the group and the actors in it (`remove_group`)."""
         if self.group is None:
             return
-        from ray.util import remove_placement_group
-
-        if not self._placed:
-            self.group.wait(self.SETTLE_S)
-        remove_placement_group(self.group)
+        remove_group(self.group, placed=self._placed)
         self.group, self._placed = None, False
+
+
+SETTLE_S = 2  # whole seconds (Ray's unit): a reservation in flight, of a group that fits, ends well within
+
+
+def remove_group(group, placed: bool) -> None:
+    """Remove placement group `group`. Ray (2.60) leaks a group's bundles when it is removed while
+    they are being reserved: their resources stay taken for the cluster's life, and a later group
+    that needs them never places (measured on a busy local Ray of 2 CPUs: a leak of 1.25 CPUs
+    within 16-28 create-then-remove cycles of a group that fits, each time;
+    tests/services/test_ray_placement.py). So a group not known to be `placed` first gets
+    `SETTLE_S` to finish a reservation in flight. A group that does not fit stays queued and costs
+    the wait in full before its removal."""
+    from ray.util import remove_placement_group
+
+    if not placed:
+        group.wait(SETTLE_S)
+    remove_placement_group(group)
 
 
 def shard_bounds(n: int, parts: int) -> list[tuple[int, int]]:

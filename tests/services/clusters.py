@@ -42,9 +42,9 @@ def empty_local_ray(timeout_s: float = 60.0) -> None:
     """Kill every named actor and remove every placement group still on the local Ray, then wait
     until all its CPUs are free (a kill and a removal are released asynchronously)."""
     import ray
-    from ray.util.placement_group import PlacementGroup, remove_placement_group
+    from ray.util.placement_group import PlacementGroup
 
-    from services.ray_backend import JobPlacement
+    from services.ray_backend import remove_group
 
     for name in ray.util.list_named_actors():
         try:
@@ -53,10 +53,8 @@ def empty_local_ray(timeout_s: float = 60.0) -> None:
             pass
     for group_id, group in ray.util.placement_group_table().items():
         if group["state"] != "REMOVED":
-            left = PlacementGroup(ray.PlacementGroupID(bytes.fromhex(group_id)))
-            if group["state"] != "CREATED":  # let a reservation in flight finish (JobPlacement.remove)
-                left.wait(JobPlacement.SETTLE_S)
-            remove_placement_group(left)
+            remove_group(PlacementGroup(ray.PlacementGroupID(bytes.fromhex(group_id))),
+                         placed=group["state"] == "CREATED")
     deadline = time.monotonic() + timeout_s
     while ray.available_resources().get("CPU", 0.0) < LOCAL_RAY_CPUS:
         assert time.monotonic() < deadline, f"the local Ray still holds CPUs: {ray.available_resources()}"

@@ -71,8 +71,8 @@ def test_bundles_follow_the_ray_section_and_an_actor_without_resources_gets_none
 def test_a_group_removed_as_soon_as_it_is_made_gives_back_all_it_reserved(local_ray):
     """Ray leaks the bundles of a group removed while they are being reserved (here one such leak of
     1.25 CPUs came in 16-28 create-then-remove cycles, and a later group of 1.5 CPUs then never
-    placed: the pattern in which the CI run of 2026-12-24 failed these tests, then hung). `remove()` lets a
-    reservation in flight finish first. 100 cycles of the shape that leaked."""
+    placed: the pattern in which the CI run of 2026-12-24 failed these tests, then hung).
+    `remove()` lets a reservation in flight finish first. 100 cycles of the shape that leaked."""
     spec = job("churn", rollout_actors=1, cpus_per_actor=0.5, learner_cpus=0.25, learner_workers=3)
     for cycle in range(100):
         JobPlacement(spec, f"churn-{cycle}").remove()
