@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterator, TypeVar
 import redis
 
 from qsgrpo.config import JobConfig
-from services.registry import MAX_ERROR_CHARS, JobRegistry, jsonable
+from services.registry import MAX_ERROR_CHARS, JobRecord, JobRegistry, jsonable
 from services.settings import Settings, get_settings
 
 log = logging.getLogger("services.driver")
@@ -175,13 +175,13 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
 
     recorded: list[int] = []
 
-    def replaced() -> bool:
+    def replaced(now: JobRecord) -> bool:
         """Whether the job has moved on to another submission (the service gave up on this driver and
         resumed the job): this driver then records nothing more and stops at the next iteration."""
-        return submission_id is not None and registry.get(job_id).submission_id != submission_id
+        return submission_id is not None and now.submission_id != submission_id
 
     def on_iteration(step: int, metrics: dict[str, Any]) -> None:
-        if replaced():
+        if replaced(registry.get(job_id)):
             log.warning("job %s is no longer submission %s's; step %d is not recorded", job_id, submission_id, step)
             return
         # The first step this driver records drops any later ones: a resume redoes them from its checkpoint.
@@ -194,7 +194,8 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
                 log.exception("Ray metrics emit failed at step %d", step)
 
     def should_stop() -> bool:
-        return registry.cancel_requested(job_id) or replaced()
+        now = registry.get(job_id)  # one read for the flag and the submission
+        return now.cancel_requested or replaced(now)
 
     callbacks: dict[str, Callable] = {"on_iteration": on_iteration, "should_stop": should_stop}
     if takes_keyword(train, "on_resume"):
