@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from policy import evaluate as ev
+from qsgrpo import jsondata
 from policy.build import PRESETS, build
 
 
@@ -50,7 +51,7 @@ def _evaluated(args):
 
 def _write_json(path, payload) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(payload, indent=2) + "\n")
+    Path(path).write_text(jsondata.dumps(payload, indent=2) + "\n")
 
 
 def _evaluate(args) -> int:

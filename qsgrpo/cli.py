@@ -8,12 +8,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
 
 import yaml
+
+from qsgrpo import jsondata
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
         except ConfigRefused as err:  # a refused resume, a cache_dir the build would delete, unusable data
             print(f"config error: {err}", file=sys.stderr)
             raise SystemExit(2)
-        print(json.dumps(summary, indent=2))
+        print(jsondata.dumps(summary, indent=2))
     elif args.command == "serve":
         from services.__main__ import main as serve
 

@@ -22,6 +22,7 @@ from typing import Callable, Protocol, Sequence
 from actor.groups import Group
 from buffer.base import HighQualityBuffer
 from driving.schema import Sample
+from qsgrpo import jsondata
 from qsgrpo.checkpoint import latest_checkpoint, load_buffer_entries, load_checkpoint, save_checkpoint, write_atomic
 from qsgrpo.config import JobConfig
 from qsgrpo.metrics import group_metrics
@@ -87,7 +88,7 @@ def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], t
                    "time_rollout": t1 - t0, "time_logprobs": t_logp - t1, "time_update": t2 - t_logp, "time_weight_push": t3 - t2,
                    "time_iteration": t3 - t0}
         with metrics_path.open("a") as f:
-            f.write(json.dumps(metrics) + "\n")
+            f.write(jsondata.dumps(metrics) + "\n")
         if on_iteration is not None:
             on_iteration(step, metrics)
         if step % job.checkpoint_every == 0 or step == job.iterations:

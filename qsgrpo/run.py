@@ -23,6 +23,7 @@ import torch
 
 from driving.datasets import load_jsonl, write_jsonl
 from driving.schema import Sample
+from qsgrpo import jsondata
 from qsgrpo.checkpoint import write_atomic
 from qsgrpo.config import ConfigRefused, JobConfig
 from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine
@@ -234,7 +235,7 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
         hard = set()
     hard_records = [r for r in records if r["sample_id"] in hard]
     result = {"held_out": summary, "held_out_hard": summarize(hard_records) if hard_records else {}}
-    (out / f"eval_{tag}.json").write_text(json.dumps(result, indent=2))
+    (out / f"eval_{tag}.json").write_text(jsondata.dumps(result, indent=2))
     return result
 
 
@@ -356,7 +357,7 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         summary = {**result, "job": job.name, "mode": job.mode, "hard_samples": len(hard), "resumed_from": start,
                    "buffer_size": rollouts.buffer_size(), "seconds": time.time() - started, "evaluation": evaluations,
                    "warnings": p.warnings}
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        (out / "summary.json").write_text(jsondata.dumps(summary, indent=2))
         return summary
     finally:
         release_backend(job, getattr(p.rollouts, "placement", None))

@@ -42,7 +42,8 @@ from typing import Any, Callable, Iterator, TypeVar
 import redis
 
 from qsgrpo.config import JobConfig
-from services.registry import MAX_ERROR_CHARS, JobRecord, JobRegistry, jsonable
+from qsgrpo.jsondata import jsonable
+from services.registry import MAX_ERROR_CHARS, JobRecord, JobRegistry
 from services.settings import Settings, get_settings
 
 log = logging.getLogger("services.driver")

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
 import uuid
 from typing import Any, Callable, Iterable, Literal, TypeVar
@@ -41,6 +40,7 @@ from redis.backoff import NoBackoff
 from redis.retry import Retry
 
 from buffer.redis_buffer import call_with_backoff  # one retry policy for every Redis client
+from qsgrpo.jsondata import jsonable
 
 log = logging.getLogger(__name__)
 
@@ -111,19 +111,6 @@ def _text(value: str | bytes) -> str:
 
 def _encode(fields: dict[str, Any]) -> dict[str, str]:
     return {name: json.dumps(value, allow_nan=False) for name, value in fields.items()}
-
-
-def jsonable(value: Any) -> Any:
-    """`value` as plain JSON data: numpy/torch scalars via `.item()`, non-finite floats as None."""
-    if hasattr(value, "item") and callable(value.item) and not isinstance(value, (str, bytes)):
-        value = value.item()
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    return value
 
 
 def new_job_id() -> str:
