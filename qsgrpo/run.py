@@ -149,9 +149,10 @@ def refuse_short_context(job: JobConfig, manifest: dict | None) -> None:
 
 def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> list[Sample]:
     """The training subset D_hard (SPEC 7): the job's own split, or selected from the toy train split
-    by the SFT policy's greedy results. A selection depends only on the SFT policy and the rule, so
-    it is cached beside the toy policy's data and shared by every job that starts from it; jobs
-    that start at once take turns (`policy.build.exclusive`), and only the first selects."""
+    by the SFT policy's greedy results. A selection depends on the SFT policy, the rule and the
+    engine settings that change greedy responses (`selection_path`), so it is cached beside the toy
+    policy's data and shared by every job that starts from it with those; jobs that start at once
+    take turns (`policy.build.exclusive`), and only the first selects."""
     if job.data.hard_split is not None:
         samples = load_jsonl(job.data.hard_split)
     elif data_dir is None:
@@ -188,9 +189,13 @@ def _select_into(cached: Path, job: JobConfig, engine, tokenizer, data_dir: Path
 
 
 def selection_path(job: JobConfig, data_dir: Path) -> Path:
-    """Where `hard_samples` caches its selection from the toy train split under `data_dir`."""
-    d = job.data
-    return data_dir / f"hard_{job.benchmark}_l2{d.l2_threshold}_pdms{d.pdms_threshold}_n{d.selection_samples}.jsonl"
+    """Where `hard_samples` caches its selection from the toy train split under `data_dir`: one file
+    per rule and per engine `max_model_len` and `dtype`, which change the greedy responses it selects
+    by (a length that cuts responses short makes their samples hard). Found by review: with only
+    the rule in the name, the first job's engine settings chose the hard set of every later job."""
+    d, e = job.data, job.engine
+    return data_dir / (f"hard_{job.benchmark}_l2{d.l2_threshold}_pdms{d.pdms_threshold}_n{d.selection_samples}"
+                       f"_len{e.max_model_len}_{e.dtype}.jsonl")
 
 
 def evaluates(job: JobConfig, data_dir: Path | None) -> bool:

@@ -22,6 +22,11 @@ def test_a_ray_driver_needs_an_engine_only_to_evaluate_or_to_select(tmp_path):
     assert not driver_needs_engine(job(), tmp_path)
     # another rule is another selection, not yet made
     assert driver_needs_engine(job(**{"data.selection_samples": 17}), tmp_path)
+    # and so are other engine settings that change greedy responses (found by review: a job whose
+    # max_model_len cut responses short chose the hard set of every later job on the policy)
+    assert driver_needs_engine(job(**{"engine.max_model_len": 300}), tmp_path)
+    assert driver_needs_engine(job(**{"engine.dtype": "bfloat16"}), tmp_path)
+    assert not driver_needs_engine(job(**{"engine.cpu_threads": 1, "search.k": 3}), tmp_path)  # these do not
     assert not driver_needs_engine(job(**{"data.hard_split": str(tmp_path / "hard.jsonl")}), None)
 
 
