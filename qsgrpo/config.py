@@ -53,10 +53,24 @@ class _Section(BaseModel):
 TOY_BUILD_ENTRIES = frozenset({"manifest.json", "data", "model"})  # what policy.build writes into <cache_dir>/<preset>
 
 
+def check_redis_url(value: str) -> str:
+    """`value` if redis-py can parse it as a Redis URL (redis://, rediss:// or unix://), else a
+    ValueError that quotes none of it: redis-py's own message can quote a piece of the password (a
+    "port" cut from an unencoded one)."""
+    from redis.connection import parse_url
+
+    try:
+        parse_url(value)
+    except ValueError:
+        raise ValueError("not a Redis URL redis-py can parse (redis://, rediss:// or unix://); percent-encode "
+                         "'/', '#', '@' and ':' in its password, or use a hex password") from None
+    return value
+
+
 class PolicyConfig(_Section):
     preset: Literal["tiny", "default"] = Field("default", description="Toy policy preset built when model_path is unset.")
-    model_path: str | None = Field(None, description="Directory of an HF-format SFT policy; unset builds the toy policy.")
-    cache_dir: str = Field(".cache/policy", description="Where the toy policy is built and reused.")
+    model_path: str | None = Field(None, min_length=1, description="Directory of an HF-format SFT policy; unset builds the toy policy.")
+    cache_dir: str = Field(".cache/policy", min_length=1, description="Where the toy policy is built and reused.")
 
     def foreign_build_dir(self) -> Path | None:
         """`<cache_dir>/<preset>` when the toy policy is to be built there and something other than a
@@ -89,7 +103,7 @@ class PolicyConfig(_Section):
 
 
 class DataConfig(_Section):
-    hard_split: str | None = Field(None, description="JSONL of hard samples; unset selects them from the toy train split.")
+    hard_split: str | None = Field(None, min_length=1, description="JSONL of hard samples; unset selects them from the toy train split.")
     samples_per_iteration: int = Field(8, ge=1, le=512, description="Hard samples in each iteration's mini-batch (SPEC 6).")
     selection_samples: int = Field(512, ge=1, le=1_000_000, description="Train-split samples greedily decoded to select hard ones.")
     max_hard_samples: int | None = Field(None, ge=1, le=100_000, description="Cap on the hard subset used for training.")
@@ -145,10 +159,19 @@ class OptimConfig(_Section):
 
 class BufferConfig(_Section):
     backend: Literal["memory", "redis"] = Field("memory", description="High-quality buffer store (SPEC 4).")
-    url: str = Field("redis://127.0.0.1:6379/0", description="Redis URL when backend is redis.")
+    url: str = Field("redis://127.0.0.1:6379/0", description="Redis URL when backend is redis (redis://, rediss:// "
+                                                             "or unix://, what redis-py reads).")
     hq_threshold: float | None = Field(None, gt=0, le=10, description="delta_hq for the buffer and the search's early stop; unset uses the job's reward's (SPEC 1: 2.05 NAVSIM, 1.8 nuScenes).")
     namespace: str | None = Field(None, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$",
                                   description="Buffer namespace; unset uses the job name (the service uses the job id).")
+
+
+    @field_validator("url")
+    @classmethod
+    def _redis_url(cls, value: str) -> str:
+        """Another URL failed only once the job had started its engine and selected its hard samples,
+        as a traceback that did not name the field."""
+        return check_redis_url(value)
 
 
 class RayConfig(_Section):
@@ -195,7 +218,7 @@ class JobConfig(_Section):
     seed: int = Field(42, ge=0, le=2**31 - 1, description="Seed of sampling and data order (the toy policy's build has its own fixed seeds).")
     iterations: int = Field(10, ge=1, le=10_000, description="Policy-optimisation iterations (the toy default keeps the README job to a few minutes once the policy is built).")
     checkpoint_every: int = Field(5, ge=1, le=10_000, description="Checkpoint every N iterations (and at the end).")
-    out_dir: str = Field("runs/toy-qs-grpo", description="Metrics, checkpoints and evaluations of this job.")
+    out_dir: str = Field("runs/toy-qs-grpo", min_length=1, description="Metrics, checkpoints and evaluations of this job.")
     evaluate: bool = Field(True, description="Greedy evaluation before and after post-training.")
     eval_samples: int = Field(64, ge=0, le=100_000, description="Held-out samples in each evaluation.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig)

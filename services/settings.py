@@ -31,6 +31,8 @@ from typing import Literal, Mapping
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
+from qsgrpo.config import check_redis_url
+
 ENV_PREFIX = "QSGRPO_"
 
 
@@ -70,14 +72,7 @@ class Settings(BaseModel):
     def _parsable_redis_url(cls, value: str) -> str:
         """Checked when the settings are built (the API and the driver build them at start), not at the
         first request: a password with `/` or `#` pasted into the URL unencoded made every route a 500."""
-        from redis.connection import parse_url
-
-        try:
-            parse_url(value)
-        except ValueError:  # its message can quote a piece of the password (a "port" cut from it)
-            raise ValueError("not a Redis URL redis-py can parse (redis://, rediss:// or unix://); percent-encode "
-                             "'/', '#', '@' and ':' in its password, or use a hex password") from None
-        return value
+        return check_redis_url(value)
 
     @model_validator(mode="after")
     def _grace_outlasts_a_submission(self) -> "Settings":

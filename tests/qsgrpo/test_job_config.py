@@ -81,3 +81,44 @@ def test_the_job_picks_the_learning_rate_schedule_and_cosine_decays_over_all_its
     with pytest.raises(ValidationError) as refused:
         JobConfig.model_validate({"optim": {"schedule": "linear"}})
     assert [e["loc"] for e in refused.value.errors()] == [("optim", "schedule")]
+
+
+@pytest.mark.parametrize("fields, loc", [
+    ({"out_dir": ""}, ("out_dir",)),
+    ({"policy": {"cache_dir": ""}}, ("policy", "cache_dir")),
+    ({"policy": {"model_path": ""}, "data": {"hard_split": "hard.jsonl"}}, ("policy", "model_path")),
+    ({"policy": {"model_path": "models/sft"}, "data": {"hard_split": ""}}, ("data", "hard_split")),
+])
+def test_an_empty_path_is_refused_naming_its_field(fields, loc):
+    """Found by review: `hard_split: ""` passed the "required with model_path" check and failed at the
+    start as `FileNotFoundError: ''`; an empty out_dir was the working directory."""
+    with pytest.raises(ValidationError) as refused:
+        JobConfig.model_validate(fields)
+    assert [e["loc"] for e in refused.value.errors()] == [loc]
+
+
+@pytest.mark.parametrize("url, ok", [
+    ("redis://127.0.0.1:6379/0", True), ("rediss://:secret@cache.example:6380/2", True),
+    ("unix:///run/redis.sock?db=1", True), ("REDIS://host:6379", True), ("redis://:a/b@host:6379/0", False),
+    ("localhost:6379", False), ("http://127.0.0.1:6379", False), ("", False), ("127.0.0.1", False),
+])
+def test_the_buffer_url_must_be_one_redis_reads(url, ok):
+    """Found by review: `buffer.url=localhost:6379` was accepted, and the job failed once its engine had
+    started and its hard samples were selected, with redis-py's ValueError naming no field. The
+    verdicts are redis-py's own: what `Redis.from_url` accepts passes, what it refuses is refused."""
+    import redis
+
+    def redis_reads(u: str) -> bool:
+        try:
+            redis.Redis.from_url(u)
+        except ValueError:
+            return False
+        return True
+
+    assert redis_reads(url) == ok
+    if ok:
+        assert JobConfig.model_validate({"buffer": {"url": url}}).buffer.url == url
+    else:
+        with pytest.raises(ValidationError, match="not a Redis URL") as refused:
+            JobConfig.model_validate({"buffer": {"url": url}})
+        assert [e["loc"] for e in refused.value.errors()] == [("buffer", "url")]
