@@ -32,8 +32,8 @@ Contracts and settled points:
   saw. Its passes too run the prompt once, frames included: the vision tower encodes a group's frames
   once per pass, not once per response. The batches of the reference (or old) pass are kept for the
   update over the same groups, so the frames are opened and processed once per iteration.
-- `state()` holds model, optimiser, scheduler, step, version and the torch/python RNG states; the
-  reference is not in it (it is the SFT policy, rebuilt from its source on resume).
+- `state()` holds model, optimiser, scheduler, step, version and the torch, CUDA, python and numpy
+  RNG states; the reference is not in it (it is the SFT policy, rebuilt from its source on resume).
 - Device: the learner computes where its policy lives (`qsgrpo.local.build_learner` places policy
   and reference by `optim.device`); every batch goes there. What it returns for others to keep or
   send, `state()`, `cpu_policy()` and `export_weights()`, is on the CPU, so a driver without a GPU
@@ -53,6 +53,7 @@ import random
 from dataclasses import dataclass
 from typing import Literal, Sequence
 
+import numpy as np
 import torch
 
 from learner.algos import group_advantages, merge_stats, policy_loss
@@ -341,6 +342,7 @@ class Learner:
                 "torch": torch.get_rng_state(),
                 "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
                 "python": random.getstate(),
+                "numpy": _numpy_rng_state(),
             },
         }
 
@@ -368,6 +370,8 @@ class Learner:
             for index, generator in enumerate(rng["cuda"][:torch.cuda.device_count()]):
                 torch.cuda.set_rng_state(generator, index)
         random.setstate(_as_python_rng_state(rng["python"]))
+        if "numpy" in rng:  # checkpoints written before 2026-12-24 hold none
+            _set_numpy_rng_state(rng["numpy"])
 
     def _tensor_state(self) -> tuple[dict, dict]:
         """CPU copies of the model's and the optimiser's state dicts (the optimiser's keyed by
@@ -410,6 +414,20 @@ def _cpu_copy(value):
     if isinstance(value, (list, tuple)):
         return type(value)(_cpu_copy(v) for v in value)
     return copy.deepcopy(value)
+
+
+def _numpy_rng_state() -> dict:
+    """numpy's global generator as weights_only-loadable data. vLLM's GPU model runner (V2) gives a
+    request without a seed one drawn from it (`vllm/v1/worker/gpu/sample/states.py`), so an
+    in-process engine's sampling continues exactly on resume only if this stream does too."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"name": str(name), "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
+
+
+def _set_numpy_rng_state(state: dict) -> None:
+    np.random.set_state((state["name"], state["keys"].numpy().astype(np.uint32), state["pos"],
+                         state["has_gauss"], state["cached_gaussian"]))
 
 
 def _as_python_rng_state(state) -> tuple:

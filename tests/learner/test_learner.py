@@ -2,7 +2,9 @@
 import copy
 import io
 import math
+import random
 
+import numpy as np
 import pytest
 import torch
 from transformers import LlamaConfig, LlamaForCausalLM
@@ -252,9 +254,12 @@ def test_state_round_trip_gives_identical_updates():
     b.load_state(saved)
     assert (b.step, b.version) == (a.step, a.version) == (2, 1)
     assert same(weights(b.policy), weights(a.policy))
-    draw_a = torch.rand(3)
+    draws = torch.rand(3), np.random.random(3), random.random()
+    np.random.seed(7), random.seed(7)  # what a resumed process's seeding leaves (qsgrpo.run.seed_everything)
     b.load_state(saved)
-    assert torch.equal(torch.rand(3), draw_a)  # torch RNG restored
+    # the torch, numpy and python streams restored (vLLM's GPU runner seeds unseeded requests from numpy's)
+    assert torch.equal(torch.rand(3), draws[0])
+    assert np.array_equal(np.random.random(3), draws[1]) and random.random() == draws[2]
 
     ma, mb = run_iteration(a, groups_of(1)), run_iteration(b, groups_of(1))
     assert same(weights(a.policy), weights(b.policy))
