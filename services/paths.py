@@ -33,8 +33,9 @@ the route can answer 422 naming the field. Rules:
   on every section, since they once failed to encode for the registry: a 500 found by
   tests/reliability/test_api_fuzz.py); the dumped config is checked again here, naming the field.
 A path that exists already must be of its field's kind (`wrong_kind`): `out_dir` and `cache_dir` a
-directory, `model_path` a directory with a `config.json`, `hard_split` a file (so `""`, the data
-root, is none of the last two); one not there yet is left to the driver, which fails it by name.
+directory, `model_path` a directory with a `config.json`, `hard_split` a file (so `"."`, the data
+root, is none of the last two; `""` JobConfig refuses); one not there yet is left to the driver,
+which fails it by name.
 Reward names are checked by `JobConfig` itself (only registered rewards validate).
 """
 from __future__ import annotations

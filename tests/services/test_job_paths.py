@@ -1,6 +1,9 @@
 """Confining a job config's paths to the data root (pure)."""
 from __future__ import annotations
 
+import pytest
+from pydantic import ValidationError
+
 from qsgrpo.config import JobConfig
 from services.paths import confine_job_config
 
@@ -46,10 +49,12 @@ def test_buffer_url_cannot_be_chosen_by_the_body(tmp_path):
 def test_out_dir_may_not_be_the_root_the_jobs_folder_or_another_jobs_directory(tmp_path):
     root = tmp_path / "data"
     root.mkdir()
-    for value in ("", ".", "jobs", "jobs/", "jobs/other1234567", "jobs/other1234567/sub", "runs/../jobs/other1234567",
+    for value in (".", "jobs", "jobs/", "jobs/other1234567", "jobs/other1234567/sub", "runs/../jobs/other1234567",
                   str(root)):
         _, errors = confine_job_config(JobConfig(out_dir=value), root, "mine12345678")
         assert [(e["loc"], e["type"]) for e in errors] == [(["body", "out_dir"], "out_dir_not_own")], value
+    with pytest.raises(ValidationError, match="at least 1 character"):  # "" (the root) never gets this far
+        JobConfig(out_dir="")
     for value in ("jobs/mine12345678", "jobs/mine12345678/rerun", "runs/mine", "jobsx"):
         confined, errors = confine_job_config(JobConfig(out_dir=value), root, "mine12345678")
         assert errors == [] and confined.out_dir == str(root / value), value
@@ -111,7 +116,6 @@ def test_a_cache_dir_whose_build_would_delete_something_else_is_refused(tmp_path
 
 def test_the_driver_refuses_to_build_over_something_else(tmp_path, monkeypatch):
     """A directory made after submission is refused where the build would run, before it deletes."""
-    import pytest
 
     import policy.build
     from qsgrpo.run import prepare_policy
@@ -131,19 +135,20 @@ def test_the_driver_refuses_to_build_over_something_else(tmp_path, monkeypatch):
 
 
 def test_a_path_that_exists_must_be_of_its_fields_kind(tmp_path):
-    """out_dir a file, model_path or hard_split naming the data root (`""`) were accepted and failed
-    the driver (found by review): 422s naming the field. Paths not there yet are the driver's."""
+    """out_dir a file, model_path or hard_split naming the data root (`"."`) were accepted and failed
+    the driver (found by review): 422s naming the field. Paths not there yet are the driver's. (An
+    empty path, `""`, is refused by JobConfig itself, tests/qsgrpo/test_job_config.py.)"""
     root = tmp_path / "data"
     root.mkdir()
     (root / "notes.txt").write_text("x")
     (root / "model").mkdir()
     cases = [({"out_dir": "notes.txt"}, ["body", "out_dir"], "out_dir_not_a_directory"),
              ({"policy": {"cache_dir": "notes.txt"}}, ["body", "policy", "cache_dir"], "cache_dir_not_a_directory"),
-             ({"policy": {"model_path": ""}, "data": {"hard_split": "notes.txt"}},
+             ({"policy": {"model_path": "."}, "data": {"hard_split": "notes.txt"}},
               ["body", "policy", "model_path"], "model_path_not_a_model"),
              ({"policy": {"model_path": "model"}, "data": {"hard_split": "notes.txt"}},
               ["body", "policy", "model_path"], "model_path_not_a_model"),
-             ({"data": {"hard_split": ""}}, ["body", "data", "hard_split"], "hard_split_not_a_file")]
+             ({"data": {"hard_split": "."}}, ["body", "data", "hard_split"], "hard_split_not_a_file")]
     for body, loc, kind in cases:
         _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
         assert [(e["loc"], e["type"]) for e in errors] == [(loc, kind)], body
