@@ -160,18 +160,12 @@ class OptimConfig(_Section):
 class BufferConfig(_Section):
     backend: Literal["memory", "redis"] = Field("memory", description="High-quality buffer store (SPEC 4).")
     url: str = Field("redis://127.0.0.1:6379/0", description="Redis URL when backend is redis (redis://, rediss:// "
-                                                             "or unix://, what redis-py reads).")
+                                                             "or unix://, what redis-py reads; checked before a job "
+                                                             "with the redis backend starts).")
     hq_threshold: float | None = Field(None, gt=0, le=10, description="delta_hq for the buffer and the search's early stop; unset uses the job's reward's (SPEC 1: 2.05 NAVSIM, 1.8 nuScenes).")
     namespace: str | None = Field(None, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$",
                                   description="Buffer namespace; unset uses the job name (the service uses the job id).")
 
-
-    @field_validator("url")
-    @classmethod
-    def _redis_url(cls, value: str) -> str:
-        """Another URL failed only once the job had started its engine and selected its hard samples,
-        as a traceback that did not name the field."""
-        return check_redis_url(value)
 
 
 class RayConfig(_Section):

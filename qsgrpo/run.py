@@ -25,7 +25,7 @@ from driving.datasets import load_jsonl, write_jsonl
 from driving.schema import Sample
 from qsgrpo import jsondata
 from qsgrpo.checkpoint import write_atomic
-from qsgrpo.config import ConfigRefused, JobConfig
+from qsgrpo.config import ConfigRefused, JobConfig, check_redis_url
 from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine
 from qsgrpo.loop import resume_step, train
 
@@ -132,6 +132,19 @@ def budget_warnings(job: JobConfig, manifest: dict | None) -> list[str]:
             f"preset {job.policy.preset!r} ({lengths['max']:.0f} tokens; median {lengths['p50']:.0f}, "
             f"p95 {lengths['p95']:.0f}): responses that long are cut before their answer and score 0 "
             f"(the clip_ratio metric counts them)"]
+
+
+def refuse_unusable_buffer_url(job: JobConfig) -> None:
+    """A redis buffer's URL that redis-py cannot parse, refused before anything starts. Found by
+    review: `buffer.url=localhost:6379` failed once the engine had started and the hard samples
+    were selected, as a traceback naming no field. Not a JobConfig check: a memory-buffer job never
+    reads the URL, and a run's saved config keeps it without its password (`saved_config_json`),
+    which a resume validates again and need not be able to use."""
+    if job.buffer.backend == "redis":
+        try:
+            check_redis_url(job.buffer.url)
+        except ValueError as exc:
+            raise ConfigRefused(f"buffer.url: {exc}") from None
 
 
 def refuse_short_context(job: JobConfig, manifest: dict | None) -> None:
@@ -326,6 +339,7 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
                  on_resume: Callable[[int], None] | None = None) -> dict:
     started = time.time()
     out = Path(job.out_dir)
+    refuse_unusable_buffer_url(job)  # before the run's files are touched
     if resume:
         refuse_changed_resume(job, out / "config.json")
     else:

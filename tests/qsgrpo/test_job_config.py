@@ -102,11 +102,17 @@ def test_an_empty_path_is_refused_naming_its_field(fields, loc):
     ("unix:///run/redis.sock?db=1", True), ("REDIS://host:6379", True), ("redis://:a/b@host:6379/0", False),
     ("localhost:6379", False), ("http://127.0.0.1:6379", False), ("", False), ("127.0.0.1", False),
 ])
-def test_the_buffer_url_must_be_one_redis_reads(url, ok):
+def test_a_redis_buffers_url_must_be_one_redis_reads(url, ok):
     """Found by review: `buffer.url=localhost:6379` was accepted, and the job failed once its engine had
-    started and its hard samples were selected, with redis-py's ValueError naming no field. The
-    verdicts are redis-py's own: what `Redis.from_url` accepts passes, what it refuses is refused."""
+    started and its hard samples were selected, with redis-py's ValueError naming no field. Now a job
+    with the redis backend is refused before anything starts (`qsgrpo train` prints it as a config
+    error and exits 2); a memory-buffer job never reads the URL, and a run's saved config may hold
+    one that no longer parses (qsgrpo.run.refuse_unusable_buffer_url). The verdicts are redis-py's
+    own: what `Redis.from_url` accepts passes, what it refuses is refused."""
     import redis
+
+    from qsgrpo.config import ConfigRefused
+    from qsgrpo.run import refuse_unusable_buffer_url
 
     def redis_reads(u: str) -> bool:
         try:
@@ -116,9 +122,10 @@ def test_the_buffer_url_must_be_one_redis_reads(url, ok):
         return True
 
     assert redis_reads(url) == ok
+    job = JobConfig.model_validate({"buffer": {"backend": "redis", "url": url}})
     if ok:
-        assert JobConfig.model_validate({"buffer": {"url": url}}).buffer.url == url
+        refuse_unusable_buffer_url(job)
     else:
-        with pytest.raises(ValidationError, match="not a Redis URL") as refused:
-            JobConfig.model_validate({"buffer": {"url": url}})
-        assert [e["loc"] for e in refused.value.errors()] == [("buffer", "url")]
+        with pytest.raises(ConfigRefused, match="^buffer.url: not a Redis URL"):
+            refuse_unusable_buffer_url(job)
+    refuse_unusable_buffer_url(JobConfig.model_validate({"buffer": {"url": url}}))  # memory: never read
