@@ -268,21 +268,47 @@ RESUMABLE_CHANGES = ("iterations", "evaluate", "buffer.url", "ray.", "optim.devi
 
 def without_password(url: str) -> str:
     """`url` with any password replaced by `***`: in the user-info (`redis://user:pw@host`, `redis://pw@host`)
-    and in a `password=` query parameter. Everything else is kept as written."""
-    from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+    and in a `password=` query parameter. Everything else is kept as written, but where the text
+    cannot be told apart, more is hidden rather than less (then the URL may no longer parse).
 
+    First as redis-py reads the URL (urllib's split: the netloc ends at the first `/`, `?` or `#`,
+    its user-info at its last `@`), then as raw text: an unencoded `/`, `?` or `#` in a password
+    ends the parsed netloc early and leaves the rest of the password, up to the last `@`, outside
+    it. Found by review: taking the raw text's last `@` first cut `?password=s3cr@t:pw` at its `@`,
+    and the saved URL kept `t:pw`."""
+    try:
+        url = _without_parsed_password(url)
+    except ValueError:  # urllib refuses the netloc (an unbalanced `[`): the raw pass below still hides it
+        pass
     scheme, sep, rest = url.partition("://")
-    if sep and "@" in rest:  # the last @ ends the user-info: a password may hold @, :, / ? and # unencoded,
-        userinfo, host = rest.rsplit("@", 1)  # which end a parsed netloc early (so the raw text, not urlsplit's)
+    if sep and "@" in rest:
+        userinfo, host = rest.rsplit("@", 1)
         user, colon, _ = userinfo.partition(":")
         url = f"{scheme}{sep}{user}:***@{host}" if colon and "/" not in user else f"{scheme}{sep}***@{host}"
+    try:
+        return _without_parsed_password(url)
+    except ValueError:
+        return f"{scheme}{sep}***" if sep else "***"
+
+
+def _without_parsed_password(url: str) -> str:
+    from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
     parts = urlsplit(url)
-    netloc = parts.netloc
-    query = parts.query
+    netloc, query = parts.netloc, parts.query
+    if "@" in netloc:
+        userinfo, host = netloc.rsplit("@", 1)
+        user, colon, _ = userinfo.partition(":")
+        netloc = f"{user}:***@{host}" if colon else f"***@{host}"
     if query:
         pairs = parse_qsl(query, keep_blank_values=True)
         if any(key == "password" for key, _ in pairs):
             query = urlencode([(key, "***" if key == "password" else value) for key, value in pairs], safe="*")
+    if (netloc, query) == (parts.netloc, parts.query):
+        return url  # as written (urlunsplit would drop the `//` of `unix:///path`)
+    if url.startswith(f"{parts.scheme}://"):
+        return (f"{parts.scheme}://{netloc}{parts.path}" + (f"?{query}" if query else "")
+                + (f"#{parts.fragment}" if parts.fragment else ""))
     return urlunsplit(parts._replace(netloc=netloc, query=query))
 
 

@@ -190,6 +190,37 @@ def test_the_saved_config_keeps_no_redis_password_and_still_resumes(tmp_path, mo
         assert "pa?ss" not in run.without_password(raw) and "#" not in run.without_password(raw).split("@")[0], raw
     assert run.without_password("redis://:pa?ss@h:6379/0") == "redis://:***@h:6379/0"
     assert run.without_password("redis://127.0.0.1:6379/0") == "redis://127.0.0.1:6379/0"
+    assert run.without_password("unix:///run/r.sock?db=1") == "unix:///run/r.sock?db=1"  # as written
+
+
+def test_no_url_redis_reads_a_password_from_keeps_any_of_it():
+    """Found by review: the raw text's last `@` was taken for the end of the user-info first, so a
+    query password holding `@` (`?password=s3cr@t:pw`) was cut there and the saved URL kept `t:pw`;
+    with `]` after the `@` urllib then raised. The passwords here are built of `Q`, `Z` and URL
+    delimiters (nothing else in the URLs holds a `Q` or a `Z`); only URLs from which redis-py
+    reads exactly that password are checked for a leak, every URL for not raising."""
+    import random
+
+    from redis.connection import parse_url
+
+    import qsgrpo.run as run
+
+    assert run.without_password("redis://127.0.0.1:6379/0?password=s3cr@t:pw") == "redis://127.0.0.1:6379/0?password=***"
+    rng, checked = random.Random(0), 0
+    forms = ("redis://:{p}@h:6379/0", "redis://user:{p}@h:6379/0", "redis://h:6379/0?password={p}",
+             "redis://h:6379/0?db=1&password={p}&x=y", "unix:///s.sock?password={p}")
+    for _ in range(5000):
+        password = "Q" + "".join(rng.choice("QZQZ@:/?#[]&=%ab1") for _ in range(rng.randint(0, 8))) + "Z"
+        url = rng.choice(forms).format(p=password)
+        try:
+            read = parse_url(url).get("password")
+        except ValueError:
+            read = None
+        saved = run.without_password(url)
+        if read == password:
+            checked += 1
+            assert "Q" not in saved and "Z" not in saved, (url, saved)
+    assert checked > 1000
 
 
 def test_the_hard_held_out_set_comes_only_from_the_sft_policys_evaluation(tmp_path, monkeypatch, caplog):
