@@ -268,18 +268,21 @@ RESUMABLE_CHANGES = ("iterations", "evaluate", "buffer.url", "ray.", "optim.devi
 
 def without_password(url: str) -> str:
     """`url` with any password replaced by `***`: in the user-info (`redis://user:pw@host`, `redis://pw@host`)
-    and in a `password=` query parameter. Everything else is kept as written, but where the text
-    cannot be told apart, more is hidden rather than less (then the URL may no longer parse).
-
-    First as redis-py reads the URL (urllib's split: the netloc ends at the first `/`, `?` or `#`,
-    its user-info at its last `@`), then as raw text: an unencoded `/`, `?` or `#` in a password
-    ends the parsed netloc early and leaves the rest of the password, up to the last `@`, outside
-    it. Found by review: taking the raw text's last `@` first cut `?password=s3cr@t:pw` at its `@`,
-    and the saved URL kept `t:pw`."""
+    and in a query parameter named like one (`password=`, `ssl_password=`). A URL redis-py reads is
+    read as redis-py reads it (urllib's split: the netloc ends at the first `/`, `?` or `#`, its
+    user-info at its last `@`) and kept as written but for the passwords. Where the text cannot be
+    told apart, more is hidden rather than less (and the URL may no longer parse): in a URL redis-py
+    refuses, or a redis:// one with an `@` after its netloc but not in its query (a db number
+    holds none), an unencoded `/`, `?` or `#` in a password ended the netloc early, so the raw text
+    up to its last `@` is hidden too. Found by review: reading the raw text's last `@` first cut
+    `?password=s3cr@t:pw` there (the saved URL kept `t:pw`) and rewrote `?client_name=a@b`."""
     try:
-        url = _without_parsed_password(url)
-    except ValueError:  # urllib refuses the netloc (an unbalanced `[`): the raw pass below still hides it
-        pass
+        redacted = _without_parsed_password(url)
+    except ValueError:  # urllib refuses the netloc (an unbalanced `[`)
+        redacted = None
+    if redacted is not None and _redis_reads(url) and not _text_after_netloc_holds_userinfo(url):
+        return redacted
+    url = url if redacted is None else redacted
     scheme, sep, rest = url.partition("://")
     if sep and "@" in rest:
         userinfo, host = rest.rsplit("@", 1)
@@ -289,6 +292,25 @@ def without_password(url: str) -> str:
         return _without_parsed_password(url)
     except ValueError:
         return f"{scheme}{sep}***" if sep else "***"
+
+
+def _redis_reads(url: str) -> bool:
+    from redis.connection import parse_url
+
+    try:
+        parse_url(url)
+    except ValueError:
+        return False
+    return True
+
+
+def _text_after_netloc_holds_userinfo(url: str) -> bool:
+    """An `@` in a redis:// or rediss:// URL's path or fragment: `redis://pa/ss@host` reads as host
+    `pa`, but was most likely meant as a password."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    return parts.scheme in ("redis", "rediss") and "@" in parts.path + parts.fragment
 
 
 def _without_parsed_password(url: str) -> str:
@@ -302,12 +324,13 @@ def _without_parsed_password(url: str) -> str:
         netloc = f"{user}:***@{host}" if colon else f"***@{host}"
     if query:
         pairs = parse_qsl(query, keep_blank_values=True)
-        if any(key == "password" for key, _ in pairs):
-            query = urlencode([(key, "***" if key == "password" else value) for key, value in pairs], safe="*")
+        if any("password" in key.lower() for key, _ in pairs):
+            query = urlencode([(key, "***" if "password" in key.lower() else value) for key, value in pairs], safe="*")
     if (netloc, query) == (parts.netloc, parts.query):
         return url  # as written (urlunsplit would drop the `//` of `unix:///path`)
-    if url.startswith(f"{parts.scheme}://"):
-        return (f"{parts.scheme}://{netloc}{parts.path}" + (f"?{query}" if query else "")
+    cut = url.find("://")
+    if cut > 0 and url[:cut].lower() == parts.scheme:  # the scheme as written, `//` kept
+        return (f"{url[:cut + 3]}{netloc}{parts.path}" + (f"?{query}" if query else "")
                 + (f"#{parts.fragment}" if parts.fragment else ""))
     return urlunsplit(parts._replace(netloc=netloc, query=query))
 
@@ -462,6 +485,7 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
     from policy.tokenizer import load_tokenizer
 
     seed_everything(job.seed)
+    refuse_unusable_buffer_url(job)  # again for a caller that does not come through run_training
     model_dir, data_dir, manifest = prepare_policy(job, progress)
     refuse_short_context(job, manifest)
     warnings = budget_warnings(job, manifest)

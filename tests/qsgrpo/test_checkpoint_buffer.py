@@ -190,7 +190,13 @@ def test_the_saved_config_keeps_no_redis_password_and_still_resumes(tmp_path, mo
         assert "pa?ss" not in run.without_password(raw) and "#" not in run.without_password(raw).split("@")[0], raw
     assert run.without_password("redis://:pa?ss@h:6379/0") == "redis://:***@h:6379/0"
     assert run.without_password("redis://127.0.0.1:6379/0") == "redis://127.0.0.1:6379/0"
-    assert run.without_password("unix:///run/r.sock?db=1") == "unix:///run/r.sock?db=1"  # as written
+    for kept in ("unix:///run/r.sock?db=1", "redis://h:6379/0?client_name=a@b", "unix:///run/a@b.sock?db=1",
+                 "redis://h/0?username=alice@corp", "REDIS://h:1/0"):  # no password: as written (a review's cases)
+        assert run.without_password(kept) == kept
+    assert run.without_password("redis://u:pw@h/0?client_name=x@y") == "redis://u:***@h/0?client_name=x@y"
+    assert run.without_password("UNIX:///s.sock?password=pw") == "UNIX:///s.sock?password=***"
+    assert run.without_password("rediss://h:6380/0?ssl_password=pw") == "rediss://h:6380/0?ssl_password=***"
+    assert run.without_password("redis://pa/ss@h") == "redis://***@h"  # redis-py reads host `pa`: hidden anyway
 
 
 def test_no_url_redis_reads_a_password_from_keeps_any_of_it():

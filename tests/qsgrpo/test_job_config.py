@@ -102,7 +102,7 @@ def test_an_empty_path_is_refused_naming_its_field(fields, loc):
     ("unix:///run/redis.sock?db=1", True), ("REDIS://host:6379", True), ("redis://:a/b@host:6379/0", False),
     ("localhost:6379", False), ("http://127.0.0.1:6379", False), ("", False), ("127.0.0.1", False),
 ])
-def test_a_redis_buffers_url_must_be_one_redis_reads(url, ok):
+def test_a_redis_buffers_url_must_be_one_redis_reads(url, ok, monkeypatch):
     """Found by review: `buffer.url=localhost:6379` was accepted, and the job failed once its engine had
     started and its hard samples were selected, with redis-py's ValueError naming no field. Now a job
     with the redis backend is refused before anything starts (`qsgrpo train` prints it as a config
@@ -129,3 +129,12 @@ def test_a_redis_buffers_url_must_be_one_redis_reads(url, ok):
         with pytest.raises(ConfigRefused, match="^buffer.url: not a Redis URL"):
             refuse_unusable_buffer_url(job)
     refuse_unusable_buffer_url(JobConfig.model_validate({"buffer": {"url": url}}))  # memory: never read
+    if not ok:  # and a caller of prepare_job alone (bench_learner) is refused before the policy is built
+        import qsgrpo.run as run
+
+        def build(*args, **kwargs):
+            raise AssertionError("the policy was prepared before the URL was checked")
+
+        monkeypatch.setattr(run, "prepare_policy", build)
+        with pytest.raises(ConfigRefused, match="^buffer.url"):
+            run.prepare_job(job)
