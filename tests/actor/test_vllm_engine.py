@@ -103,6 +103,65 @@ def test_eos_and_stop_tag_end_with_stop_and_tags_appear_in_text(base_engine, hf_
     assert free.token_ids[0] == close and free.text.startswith("</think_step>")
 
 
+def test_an_eos_of_the_generation_config_ends_the_text_as_the_tokenizers_does(hf_policy, tiny_policy_dir,
+                                                                                tiny_tokenizer, tmp_path):
+    """vLLM stops on the generation config's EOS ids too, as stop tokens whose text it keeps
+    (include_stop_str_in_output). Found by review: only the tokenizer's EOS text was stripped, so a
+    Qwen-VL response ending on <|endoftext|> (its second EOS) kept it after </answer> and scored 0.
+    Here the pad token is the model's second EOS, and a model that emits it first is loaded."""
+    import json
+    import shutil
+
+    from actor.vllm_engine import EngineConfig, VLLMEngine, eos_token_ids
+
+    model_dir = tmp_path / "policy"
+    shutil.copytree(tiny_policy_dir, model_dir)
+    eos, pad = tiny_tokenizer.eos_token_id, tiny_tokenizer.pad_token_id
+    (model_dir / "generation_config.json").write_text(json.dumps({"eos_token_id": [eos, pad]}))
+    assert eos_token_ids(str(model_dir), eos) == sorted({eos, pad})
+    assert eos_token_ids(str(tiny_policy_dir), eos) == [eos]
+    prefix = random_prefix(20, seed=2, vocab=len(tiny_tokenizer))
+    second = VLLMEngine(model_dir, EngineConfig(max_model_len=256, kv_cache_memory_bytes=16 << 20))
+    try:
+        second.load_weights(state_dict_for_engine(forcing_first_token(hf_policy, prefix, pad)), version=1)
+        [[c]] = second.sample([greedy(prefix, 5)])
+        assert (c.token_ids, c.text, c.finish_reason) == ([pad], "", "stop")
+        second.load_weights(state_dict_for_engine(forcing_first_token(hf_policy, prefix, eos)), version=2)
+        [[c]] = second.sample([greedy(prefix, 5)])
+        assert (c.token_ids, c.text, c.finish_reason) == ([eos], "", "stop")
+    finally:
+        second.close()
+
+
+def test_tensor_parallel_weights_go_through_safetensors_even_in_process():
+    """Found by review: tensor parallelism runs vLLM's multiprocess executor in either engine mode
+    (`EngineConfig.llm_kwargs`), and the in-process load sent its tensors through that executor's
+    RPC, where tensors arrive mangled (measured in multiprocess mode, ../shared/notes/vllm-cpu.md).
+    It now writes safetensors and sends their path, as multiprocess mode does. (The engine's vLLM
+    is a recorder here: this machine has no GPUs for tensor parallelism.)"""
+    from actor.vllm_engine import EngineConfig, VLLMEngine
+
+    calls = []
+
+    class Recorder:
+        def collective_rpc(self, method, kwargs):
+            calls.append((method, dict(kwargs)))
+
+        def reset_prefix_cache(self):
+            return True
+
+    for tp, expected in ((2, "weights_path"), (1, "weights_iterator")):
+        engine = VLLMEngine.__new__(VLLMEngine)
+        engine.config, engine._llm = EngineConfig(tensor_parallel_size=tp), Recorder()
+        engine._weights_dir, engine._version, engine.multimodal = None, 0, False
+        engine._stats = type("Stats", (), {"extra": {"weight_loads": 0}})()
+        engine.load_weights({"w": torch.ones(2)}, version=3)
+        method, kwargs = calls.pop()
+        assert (method, list(kwargs), engine.version) == ("reload_weights", [expected], 3), tp
+        if engine._weights_dir is not None:
+            engine._weights_dir.cleanup()
+
+
 def test_stop_string_cuts_tokens_and_text_at_its_first_occurrence(base_engine, tiny_tokenizer):
     prefix = tuple(tiny_tokenizer.encode("Drive straight. <think_step>the truck ahead"))
     [[full]] = base_engine.sample([greedy(prefix, 40)])
