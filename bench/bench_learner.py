@@ -25,12 +25,16 @@ optimiser step the update takes (`optim.updates_per_iteration`, 1 by default), s
 the same passes, in the same precision (`optim.compute_dtype`); `--repeats` alternating rounds,
 medians. The bare passes' batches are collated before any timing, as the update's are (it reuses
 the reference pass's), so the update-only ratio times passes alone on both sides and the
-ref+update ratio also charges the learner its collation. Tokens = padded prompt+response
-positions the model processes per pass; rates count the trained tokens, per pass times passes.
+ref+update ratio also charges the learner its collation. Tokens = the batch's padded
+prompt+response positions per pass, on every side; rates count them per pass times passes. Passes
+that run each group's prompt once run fewer positions (P + G*T, `prompt_once_positions_per_pass`),
+so their rates are the batch's tokens per second, not positions the model ran.
 Reported: learner tokens/s (update only, and ref+update) as ratios to the bare forward+backward
 (target >= 0.7). The learner runs each group's prompt once (learner.model.group_logprobs), the bare
-pass runs the padded rows, so a ratio above 1 is that saving; a third, informative side, the same
-bare pass with the prompt run once (`bare_prompt_once`), gives the learner's own overhead.
+pass runs the padded rows, so a ratio above 1 is that saving; a third side, the same bare pass with
+the prompt run once (`bare_prompt_once`), gives the learner's own overhead, like for like: a third
+target row since 2026-12-24 (a review: the first two credit the learner with positions it never
+runs, so only this one says whether its overhead is within the target).
 
 Prints tables and writes JSON (default bench/results/learner.json, shape in bench/common.py).
 Usage: python bench/bench_learner.py [--preset default] [--iterations 3] [--set key=value ...]
@@ -253,7 +257,10 @@ def main(argv=None) -> None:
                "steady_mean": mean_split(splits[1:] or splits), "iterations": splits, "side_by_side": sbs}
     targets = [target("learner update tokens/s / bare forward+backward", sbs["update_over_bare"], 0.7),
                target("learner (ref log-probs + update) tokens/s / bare forward+backward",
-                      sbs["learner_over_bare"], 0.7)]
+                      sbs["learner_over_bare"], 0.7),
+               target("learner (ref log-probs + update) / bare forward+backward run the same way (each prompt "
+                      "once; like for like)", ratio(sbs["bare_prompt_once_s"], sbs["logprobs_s"] + sbs["update_s"]),
+                      0.7)]
     path = run.finish(results, targets, args.out)
     print(report(run.payload(results, targets)))
     print(f"wrote {path}")
