@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 
 from policy import evaluate as ev
-from qsgrpo import jsondata
 from policy.build import PRESETS, build
+from qsgrpo import jsondata
 
 
 def _build(args) -> int:

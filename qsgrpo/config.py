@@ -167,7 +167,6 @@ class BufferConfig(_Section):
                                   description="Buffer namespace; unset uses the job name (the service uses the job id).")
 
 
-
 class RayConfig(_Section):
     backend: Literal["local", "ray"] = Field("local", description="One process, or rollout actors and a learner actor on Ray.")
     rollout_actors: int = Field(1, ge=1, le=256, description="Rollout actors, each with its own engine.")

@@ -295,10 +295,8 @@ def without_password(url: str) -> str:
 
 
 def _redis_reads(url: str) -> bool:
-    from redis.connection import parse_url
-
     try:
-        parse_url(url)
+        check_redis_url(url)
     except ValueError:
         return False
     return True
