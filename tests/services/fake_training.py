@@ -15,6 +15,8 @@ import os
 import time
 from pathlib import Path
 
+from qsgrpo.checkpoint import write_atomic
+
 
 def expected_metrics(step: int) -> dict:
     return {
@@ -41,7 +43,8 @@ def run_training(config, *, resume=False, on_iteration=None, should_stop=None, o
         time.sleep(delay)
         if config.name.startswith("fail") and step == 2:
             raise RuntimeError(f"injected failure at step {step}")
-        checkpoint.write_text(json.dumps({"step": step}))
+        write_atomic(checkpoint, json.dumps({"step": step}))  # as the real loop writes its files: a driver
+        # SIGKILLed mid-write (tests/reliability/test_ray_head_restart.py) left an empty checkpoint.json
         if on_iteration is not None:
             on_iteration(step, expected_metrics(step))
     return {"state": "succeeded", "steps": config.iterations, "resumed_from": start, "pid": os.getpid()}
