@@ -52,8 +52,10 @@ class BufferEntry:
 
     def validate(self) -> None:
         """Raise ValueError unless the entry can be stored and read back by `from_json`: every field
-        of its type, a non-empty id, a finite reward, int token ids. (Before, a float version was
-        stored, and then every read of its namespace raised.)"""
+        of its type, a non-empty id, a finite reward, int token ids, text that is valid Unicode.
+        (Before, a float version was stored, and then every read of its namespace raised; and a text
+        with a lone surrogate was stored, and then every offer for its sample failed in Redis's Lua,
+        whose JSON decoder refuses the escape, found by review.)"""
         _check_types({name: getattr(self, name) for name in self.__dataclass_fields__})
         if not self.sample_id:
             raise ValueError("sample_id must be a non-empty string")
@@ -61,6 +63,12 @@ class BufferEntry:
             raise ValueError(f"reward must be finite, got {self.reward!r}")
         if not all(isinstance(t, int) and not isinstance(t, bool) for t in self.token_ids):
             raise ValueError("token_ids must be ints")
+        for name in ("sample_id", "text"):
+            try:
+                getattr(self, name).encode("utf-8")
+            except UnicodeEncodeError:  # a lone surrogate, which JSON writes as an escape Redis's cjson refuses
+                raise ValueError(f"BufferEntry {self.sample_id!r:.80}: {name} is not valid Unicode (a lone "
+                                 "surrogate)") from None
 
 
 _FIELD_TYPES = (("sample_id", str, "str"), ("text", str, "str"), ("token_ids", (list, tuple), "a list"),

@@ -136,7 +136,8 @@ def test_malformed_entries_raise(backend):
 
 
 @pytest.mark.parametrize("field, value", [("version", 3.0), ("version", True), ("text", 5), ("created_at", "now"),
-                                          ("token_ids", "12"), ("sample_id", 7)])
+                                          ("token_ids", "12"), ("sample_id", 7), ("text", "step \ud83d"),
+                                          ("sample_id", "s\udc00")])
 def test_an_entry_that_could_not_be_read_back_is_refused_and_the_namespace_stays_readable(backend, field, value):
     """A review: `offer` stored an entry `from_json` refuses (a float version), and from then on every
     `get_many` and `items` of its namespace raised, the iteration-start read and the checkpoint's
