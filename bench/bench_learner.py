@@ -203,6 +203,7 @@ def side_by_side(job, model_dir: str, groups, pad_id: int, repeats: int) -> dict
             "bare_prompt_once_s": once,
             "bare_prompt_once_tokens_per_s": ratio(tokens * job.optim.updates_per_iteration, once),
             "update_over_bare_prompt_once": ratio(once, update),
+            "learner_over_bare_prompt_once": ratio(once, statistics.median(logp_s) + update),
             "logprob_runs_s": logp_s, "update_runs_s": update_s, "bare_runs_s": bare_s, "bare_prompt_once_runs_s": once_s}
 
 
@@ -259,8 +260,7 @@ def main(argv=None) -> None:
                target("learner (ref log-probs + update) tokens/s / bare forward+backward",
                       sbs["learner_over_bare"], 0.7),
                target("learner (ref log-probs + update) / bare forward+backward run the same way (each prompt "
-                      "once; like for like)", ratio(sbs["bare_prompt_once_s"], sbs["logprobs_s"] + sbs["update_s"]),
-                      0.7)]
+                      "once; like for like)", sbs["learner_over_bare_prompt_once"], 0.7)]
     path = run.finish(results, targets, args.out)
     print(report(run.payload(results, targets)))
     print(f"wrote {path}")
@@ -286,7 +286,7 @@ def report(payload: dict) -> str:
         text += (f"; the learner's passes run each group's prompt once: {s['prompt_once_positions_per_pass']} "
                  f"positions per pass; against the bare pass run the same way, update "
                  f"{s['update_over_bare_prompt_once']:.3f}, ref log-probs + update "
-                 f"{ratio(s['bare_prompt_once_s'], s['logprobs_s'] + s['update_s']):.3f}")
+                 f"{s['learner_over_bare_prompt_once']:.3f}")
     return text + "\n\n" + targets_table(payload["targets"]) + "\n" + machine_line(payload["machine"])
 
 
