@@ -228,14 +228,12 @@ def _train_and_record(registry: JobRegistry, job_id: str, train: TrainFn, config
             summary = train(config, resume=resume, **callbacks)
     except BaseException as exc:  # noqa: BLE001 - every way out is recorded, SystemExit included
         log.error("job %s failed:\n%s", job_id, traceback.format_exc())
-        if persist("the cancel flag", lambda: registry.cancel_requested(job_id)):
-            persist("the cancel", lambda: registry.transition(job_id, ["running"], "cancelled", where=where,
-                                                              finished_at=time.time()))
-            return 0
         error = error_text(exc)
-        persist("the failure", lambda: registry.transition(job_id, ["running"], "failed", where=where, error=error,
-                                                           finished_at=time.time()))
-        return 1
+        ended = persist("the end", lambda: registry.end_unsuccessful(job_id, ["running"], error, where=where,
+                                                                     finished_at=time.time()))
+        if ended is None:
+            log.warning("job %s is no longer running as this driver's (%s); its failure is not recorded", job_id, where)
+        return 0 if ended == "cancelled" else 1
     summary = jsonable(dict(summary or {}))
     state = "cancelled" if summary.get("state") == "cancelled" else "succeeded"
     if not persist("the result", lambda: registry.transition(job_id, ["running"], state, where=where, summary=summary,
@@ -264,8 +262,8 @@ def main(argv: list[str] | None = None, settings: Settings | None = None) -> int
         log.error("job %s could not start:\n%s", record.id, traceback.format_exc())
         where = {"submission_id": args.submission_id} if args.submission_id is not None else None
         error = error_text(exc)
-        persist("the failure", lambda: registry.transition(record.id, ["queued"], "failed", where=where, error=error,
-                                                           finished_at=time.time()))
+        persist("the failure", lambda: registry.end_unsuccessful(record.id, ["queued"], error, where=where,
+                                                                 finished_at=time.time()))
         return 1
     return run_job(registry, args.job_id, train, resume=args.resume, redis_url=settings.redis_url,
                    metrics_sink=sink, submission_id=args.submission_id)

@@ -366,12 +366,9 @@ class JobService:
         """`failed` with `error` (`cancelled` if a cancel was asked for), iff the record is still in its
         state and holds the values of `where` (it is still the attempt that was judged). The cancel flag
         is read in the same step, not from `record`: a listing's copy may predate a cancel."""
-        now = time.time()
-        if not self.registry.transition(record.id, [record.state], "cancelled",
-                                        where={**where, "cancel_requested": True}, finished_at=now):
-            # Ray's message carries up to 20,000 characters of log
-            self.registry.transition(record.id, [record.state], "failed", where={**where, "cancel_requested": False},
-                                     error=error[:MAX_ERROR_CHARS], finished_at=now)
+        # Ray's message carries up to 20,000 characters of log
+        self.registry.end_unsuccessful(record.id, [record.state], error[:MAX_ERROR_CHARS], where=where,
+                                       finished_at=time.time())
         return self.registry.get(record.id)
 
     def cancel(self, job_id: str, force: bool = False) -> JobRecord:

@@ -282,6 +282,21 @@ class JobRegistry:
             raise JobNotFound(job_id)
         return result == 1
 
+    def end_unsuccessful(self, job_id: str, from_states: Iterable[str], error: str, *,
+                         where: dict[str, Any] | None = None, **fields: Any) -> JobState | None:
+        """End the job `cancelled` if its cancel flag stands, else `failed` with `error`, iff it is in
+        `from_states` and holds `where`; the state set, or None if neither applied. The flag is read in
+        the same step as each write, never before it: a cancel that lands between a read and the write
+        would otherwise end the job `failed`. The flag only rises while a job is active, so the third
+        try covers a cancel that lands between the first two."""
+        for flagged in (True, False, True):
+            to_state: JobState = "cancelled" if flagged else "failed"
+            extra = {} if flagged else {"error": error}
+            if self.transition(job_id, from_states, to_state, where={**(where or {}), "cancel_requested": flagged},
+                               **extra, **fields):
+                return to_state
+        return None
+
     def update(self, job_id: str, **fields: Any) -> None:
         """Overwrite `fields` of an existing job (no state check)."""
         key = self._job_key(job_id)

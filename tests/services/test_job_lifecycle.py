@@ -582,3 +582,56 @@ def test_the_services_own_error_is_cut_to_the_registrys_limit(service):
     service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "log line\n" * 2500)
     failed = service.get(job.id)
     assert failed.state == "failed" and len(failed.error) == MAX_ERROR_CHARS
+
+
+def _cancel_lands_before(monkeypatch, nth_end: int) -> None:
+    """A cancel request reaches the registry just before the `nth_end` write (1 = the first) that ends
+    a job, a transition to `failed` or `cancelled`, by any JobRegistry (the driver's `main` opens its own)."""
+    transition, ends = JobRegistry.transition, []
+
+    def racing(self, job_id, from_states, to_state, **kwargs):
+        if to_state in ("failed", "cancelled"):
+            ends.append(to_state)
+            if len(ends) == nth_end:
+                self.request_cancel(job_id)
+        return transition(self, job_id, from_states, to_state, **kwargs)
+
+    monkeypatch.setattr(JobRegistry, "transition", racing)
+
+
+@pytest.mark.parametrize("nth_end", [1, 2])
+def test_a_cancel_that_lands_as_a_driver_records_its_failure_ends_the_job_cancelled(service, redis_server,
+                                                                                   monkeypatch, nth_end):
+    """The driver's failure path read the cancel flag and then wrote `failed`: a cancel (POST
+    /jobs/{id}/cancel, or a force cancel whose stop is what made training raise) that landed between
+    the read and the write ended the job `failed`, though a cancel had been asked for. The flag is now
+    read in the same step as each write, as the service's own end does (`JobService._end`); nth_end = 2
+    lands the cancel between the first two tries."""
+    from services.driver import run_job
+
+    job = _submit(service, f"race-{nth_end}")
+
+    def train(config, *, resume, on_iteration, should_stop):
+        on_iteration(1, {"reward": 0.5})
+        raise RuntimeError("stopped mid-iteration")
+
+    _cancel_lands_before(monkeypatch, nth_end)
+    code = run_job(service.registry, job.id, train, resume=False, redis_url=redis_server,
+                   submission_id=job.submission_id)
+    now = service.registry.get(job.id)
+    assert (code, now.state, now.cancel_requested, now.error) == (0, "cancelled", True, None)
+
+
+def test_a_driver_that_cannot_start_a_job_being_cancelled_ends_it_cancelled(service, redis_server, monkeypatch):
+    """The same race before the job runs: a queued job's cancel raises the flag and then ends the job;
+    the driver's could-not-start failure in between ended it `failed`."""
+    from services.driver import main
+    from services.settings import Settings
+
+    job = _submit(service, "race-start")
+    settings = Settings(redis_url=redis_server, redis_prefix=service.registry._prefix,
+                        training_entry="no_such_module:run_training")
+    _cancel_lands_before(monkeypatch, 1)
+    assert main(["--job-id", job.id, "--submission-id", job.submission_id], settings=settings) == 1
+    now = service.registry.get(job.id)
+    assert (now.state, now.cancel_requested, now.error) == ("cancelled", True, None)
