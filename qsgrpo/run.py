@@ -160,16 +160,27 @@ def refuse_short_context(job: JobConfig, manifest: dict | None) -> None:
                             f"{int(lengths['max']) + job.search.max_tokens}")
 
 
-def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> list[Sample]:
+HARD_TRAIN = "hard_train.jsonl"  # a run's selected hard samples, in its out_dir (`hard_samples`)
+
+
+def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None, run_dir: Path | None = None) -> list[Sample]:
     """The training subset D_hard (SPEC 7): the job's own split, or selected from the toy train split
     by the SFT policy's greedy results. A selection depends on the SFT policy, the rule and the
     engine settings that change greedy responses (`selection_path`), so it is cached beside the toy
     policy's data and shared by every job that starts from it with those; jobs that start at once
-    take turns (`policy.build.exclusive`), and only the first selects."""
+    take turns (`policy.build.exclusive`), and only the first selects.
+
+    With `run_dir` (a run's out_dir, which a fresh start empties of it), a selection is also kept
+    there as `HARD_TRAIN`, and a resume trains on that copy: the same samples whatever became of the
+    shared cache since (removed, or made under an older file name, which a resume then did not find
+    and selected again)."""
+    recorded = run_dir / HARD_TRAIN if run_dir is not None and job.data.hard_split is None else None
     if job.data.hard_split is not None:
         samples = load_jsonl(job.data.hard_split)
     elif data_dir is None:
         raise ConfigRefused("data.hard_split is required when policy.model_path is set")
+    elif recorded is not None and recorded.exists():
+        samples = load_jsonl(recorded)
     else:
         cached = selection_path(job, data_dir)
         if not cached.exists():
@@ -181,6 +192,8 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None) -> li
                 if not cached.exists():  # another job may have written it while this one waited
                     _select_into(cached, job, engine, tokenizer, data_dir)
         samples = load_jsonl(cached)
+        if recorded is not None:
+            write_atomic(recorded, cached.read_text(encoding="utf-8"))
     if job.data.max_hard_samples is not None:
         samples = samples[: job.data.max_hard_samples]
     if not samples:
@@ -217,13 +230,16 @@ def evaluates(job: JobConfig, data_dir: Path | None) -> bool:
     return job.evaluate and data_dir is not None and job.eval_samples > 0
 
 
-def driver_needs_engine(job: JobConfig, data_dir: Path | None) -> bool:
+def driver_needs_engine(job: JobConfig, data_dir: Path | None, run_dir: Path | None = None) -> bool:
     """Whether the job's own process needs an engine: it runs the rollouts (local backend), it
-    evaluates, or it has hard samples to select. A Ray job's driver otherwise starts none (no
-    KV cache to reserve, one vLLM start less per run and per resume)."""
+    evaluates, or it has hard samples to select (none in the shared cache, none kept in `run_dir`).
+    A Ray job's driver otherwise starts none (no KV cache to reserve, one vLLM start less per run and
+    per resume)."""
     if job.ray.backend == "local" or evaluates(job, data_dir):
         return True
-    return job.data.hard_split is None and data_dir is not None and not selection_path(job, data_dir).exists()
+    if job.data.hard_split is not None or data_dir is None:
+        return False
+    return not selection_path(job, data_dir).exists() and not (run_dir is not None and (run_dir / HARD_TRAIN).exists())
 
 
 def _hard_ids(job: JobConfig, records: list[dict]) -> list[str]:
@@ -391,12 +407,12 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         refuse_changed_resume(job, out / "config.json")
     else:
         shutil.rmtree(out / "checkpoints", ignore_errors=True)
-        for stale in ("metrics.jsonl", "summary.json", "hard_test_ids.json"):
+        for stale in ("metrics.jsonl", "summary.json", "hard_test_ids.json", HARD_TRAIN):
             (out / stale).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "config.json", saved_config_json(job))  # a cut config.json would block every resume
 
-    p = prepare_job(job, progress)
+    p = prepare_job(job, progress, run_dir=out)
     try:
         data_dir, tokenizer, engine, hard, rollouts, learner = p.data_dir, p.tokenizer, p.engine, p.hard, p.rollouts, p.learner
         # An in-process buffer dies with the job, so its checkpoints hold its entries; Redis keeps its own.
@@ -476,8 +492,9 @@ class JobPieces:
     processor: object = None  # a VLM policy's processor (prompts with frames, checkpoints), None for a text policy
 
 
-def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
-    """Seed, SFT policy, tokenizer, engine, hard samples, then the rollout/learner backend."""
+def prepare_job(job: JobConfig, progress: bool = False, run_dir: Path | None = None) -> JobPieces:
+    """Seed, SFT policy, tokenizer, engine, hard samples, then the rollout/learner backend. `run_dir`:
+    the run's out_dir, where a selected hard set is kept for its resumes (`hard_samples`)."""
     from actor.worker import close_step_id
     from learner.model import vlm_processor
     from policy.tokenizer import load_tokenizer
@@ -495,10 +512,10 @@ def prepare_job(job: JobConfig, progress: bool = False) -> JobPieces:
     tokenizer = load_tokenizer(model_dir)
     processor = vlm_processor(model_dir)
     close_step_id(tokenizer, job.mode)  # what each rollout worker checks, checked before any engine starts
-    needs_engine = driver_needs_engine(job, data_dir)
+    needs_engine = driver_needs_engine(job, data_dir, run_dir)
     # Only a selection from the toy split needs the engine before the hard samples are known.
     engine = make_engine(job, str(model_dir)) if needs_engine and job.data.hard_split is None else None
-    hard = hard_samples(job, engine, tokenizer, data_dir)
+    hard = hard_samples(job, engine, tokenizer, data_dir, run_dir)
     if (warning := small_hard_set_warning(job, len(hard))) is not None:
         log.warning("job %s: %s", job.name, warning)
         warnings.append(warning)

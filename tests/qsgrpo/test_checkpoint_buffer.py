@@ -84,7 +84,7 @@ def test_a_redis_job_resumed_before_its_first_checkpoint_keeps_its_entries(redis
         def buffer_size(self):
             return len(buffer)
 
-    monkeypatch.setattr(run, "prepare_job", lambda job, progress=False: run.JobPieces(
+    monkeypatch.setattr(run, "prepare_job", lambda job, progress=False, run_dir=None: run.JobPieces(
         None, None, None, None, [], Rollouts(), make_learner(), []))
     monkeypatch.setattr(run, "train", lambda *args, **kwargs: {"state": "succeeded", "step": job.iterations})
     buffer.offer(entry("found-before-the-crash", 2.3))
@@ -135,7 +135,7 @@ def stand_in_training(monkeypatch) -> list[int]:
 
     built: list[int] = []
 
-    def prepare(job, progress=False):
+    def prepare(job, progress=False, run_dir=None):
         built.append(job.iterations)
         return run.JobPieces(None, None, None, None, [], Rollouts(), make_learner(), [])
 

@@ -54,6 +54,57 @@ def test_the_selection_path_is_the_one_hard_samples_reads(tmp_path):
         hard_samples(job(**{"data.selection_samples": 17}), None, None, tmp_path)
 
 
+def test_a_run_keeps_its_selection_and_its_resume_trains_on_that_copy(tmp_path):
+    """The shared selection cache is keyed by the rule and the engine settings (selection_path); a
+    resume whose cache file is gone (removed, or made under an older file name, 168cbe3) selected
+    again. A run now keeps the samples it selected in its out_dir (HARD_TRAIN) and a resume reads them
+    there: without an engine, whatever the cache holds now. A job on its own split keeps no copy."""
+    from driving.datasets import write_jsonl
+    from driving.scenes import generate_samples
+    from qsgrpo.run import HARD_TRAIN
+
+    data, run_dir = tmp_path / "data", tmp_path / "run"
+    data.mkdir()
+    run_dir.mkdir()
+    samples = generate_samples(3, seed=3, split="train")
+    write_jsonl(selection_path(job(), data), samples)
+    ids = [s.sample_id for s in samples]
+    assert [s.sample_id for s in hard_samples(job(), None, None, data, run_dir)] == ids
+    assert (run_dir / HARD_TRAIN).read_bytes() == selection_path(job(), data).read_bytes()
+
+    selection_path(job(), data).unlink()  # the cache is gone: the run's own copy stands
+    assert not driver_needs_engine(job(), data, run_dir) and driver_needs_engine(job(), data)
+    assert [s.sample_id for s in hard_samples(job(), None, None, data, run_dir)] == ids
+    write_jsonl(selection_path(job(), data), samples[:1])  # a later selection in the cache: still the copy
+    assert [s.sample_id for s in hard_samples(job(), None, None, data, run_dir)] == ids
+    assert [s.sample_id for s in hard_samples(job(**{"data.max_hard_samples": 2}), None, None, data, run_dir)] == ids[:2]
+
+    own = tmp_path / "own.jsonl"
+    write_jsonl(own, samples[1:])
+    other_run = tmp_path / "other"
+    other_run.mkdir()
+    assert len(hard_samples(job(**{"data.hard_split": str(own)}), None, None, None, other_run)) == 2
+    assert not (other_run / HARD_TRAIN).exists()
+
+
+def test_a_fresh_start_drops_the_previous_runs_selection(tmp_path, monkeypatch):
+    """A run started afresh in an out_dir (not a resume) selects anew: the copy is a resume's only."""
+    import qsgrpo.run as run
+    from tests.qsgrpo.test_checkpoint_buffer import stand_in_training
+
+    seen: list[bool] = []
+    stand_in_training(monkeypatch)
+    prepare = run.prepare_job
+    monkeypatch.setattr(run, "prepare_job", lambda job, progress=False, run_dir=None: (
+        seen.append((run_dir / run.HARD_TRAIN).exists()), prepare(job, progress, run_dir))[1])
+    base = {"out_dir": str(tmp_path / "run"), "evaluate": False, "buffer.backend": "memory"}
+    run.run_training(job(**base))
+    (tmp_path / "run" / run.HARD_TRAIN).write_text("")
+    run.run_training(job(**base), resume=True)
+    run.run_training(job(**base))
+    assert seen == [False, True, False]
+
+
 def test_jobs_starting_at_once_select_once_and_read_one_selection(tmp_path, monkeypatch):
     """Two jobs (threads here; flock locks separate opens, so threads contend as processes do) find
     no selection and select at once. Only one runs the greedy evaluation; the other waits and reads
