@@ -203,11 +203,29 @@ class _Cache(_State):
 
 
 def _offer_pending(buffer: HighQualityBuffer, states: Sequence[_State]) -> None:
-    """The phase's buffer writes in one `offer_many`, before the next engine call."""
+    """The phase's buffer writes in one `offer_many`, before the next engine call.
+
+    A refused offer means an entry at least as good was stored since iteration start, which only a
+    retried shard's lost attempt does (samples are disjoint across shards). That attempt, seeded as
+    its retry is (services.ray_backend), made this very write: an entry of the same text, tokens,
+    reward and version counts as this group's write (it was uncounted, `buffer_writes` one short).
+    In a run without retries nothing is refused and the buffer is not read again."""
     pending = [s for s in states if s.pending is not None]
-    if pending:
-        for s, stored in zip(pending, buffer.offer_many([s.pending for s in pending]), strict=True):
-            s.offered(stored)
+    if not pending:
+        return
+    stored = buffer.offer_many([s.pending for s in pending])
+    refused = [i for i, ok in enumerate(stored) if not ok]
+    held = buffer.get_many([pending[i].pending.sample_id for i in refused]) if refused else {}
+    for i in refused:
+        stored[i] = _same_write(held.get(pending[i].pending.sample_id), pending[i].pending)
+    for s, ok in zip(pending, stored, strict=True):
+        s.offered(ok)
+
+
+def _same_write(held: BufferEntry | None, offered: BufferEntry) -> bool:
+    """Whether `held` is `offered` but for its time of writing."""
+    return held is not None and (held.text, list(held.token_ids), held.reward, held.version) == \
+        (offered.text, list(offered.token_ids), offered.reward, offered.version)
 
 
 def _entry(sample_id: str, r: Response) -> BufferEntry:

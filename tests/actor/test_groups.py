@@ -143,6 +143,47 @@ def test_a_rollout_that_beats_a_stale_cached_entry_but_not_the_buffer_is_no_repl
     assert group_metrics([group], HQ)["buffer_replaced"] == 0
 
 
+def _retry_script(branch):
+    """(script, cached-entry maker, rewards) of a shard whose first attempt writes once."""
+    if branch == "no_cache":
+        return no_cache_script(), (lambda buffer: None), REWARDS
+    roll = [t(61, -0.1), t(80, -0.5), t(63, -0.2), t(63, -0.2), t(64, -0.3)]  # the last one a top-up
+    return {P: roll}, (lambda buffer: cached_entry(buffer, 90, 1.9)), {**REWARDS, 90: 1.9}
+
+
+@pytest.mark.parametrize("branch, event", [("no_cache", "stored"), ("cache", "replaced")])
+def test_a_retried_shard_counts_the_write_its_lost_attempt_made(branch, event):
+    """services.ray_backend retries a dead actor's shard with the buffer read of iteration start and
+    the shard's seed, so the retry draws what its lost attempt drew; when that attempt died after
+    its write, the retry's offer of the same entry was refused and its group reported no write
+    (`buffer_writes` and `buffer_replaced` one short; found by review). An entry equal to the offer
+    but for its time of writing is now this group's write. Two attempts on one scripted engine
+    each, over one real buffer."""
+    from qsgrpo.metrics import group_metrics
+
+    script, cache, rewards = _retry_script(branch)
+    buffer = RecordingBuffer()
+    read_at_start = cache(buffer)
+    attempts = []
+    for _ in range(2):  # the lost attempt, whose groups never arrive, then the retry
+        engine = ScriptedEngine(script, version=5)
+        (group,) = build_groups(engine, buffer, [task(rewards=rewards)], [read_at_start], config())
+        attempts.append(group)
+    assert [ok for *_, ok, _ in buffer.offers] == [True, False]  # the retry's offer is refused
+    lost, retry = attempts
+    assert (retry.buffer_event, retry.buffer_written) == (lost.buffer_event, lost.buffer_written) == (event, True)
+    counts = group_metrics([retry], HQ)
+    assert (counts["buffer_writes"], counts["buffer_replaced"]) == (1, int(event == "replaced"))
+
+
+def test_an_equal_text_stored_by_another_version_is_not_the_groups_write():
+    engine = ScriptedEngine(no_cache_script(), version=5)
+    buffer = RecordingBuffer(engine)
+    assert buffer.offer(BufferEntry("x", text(70, [A]), ids(70, [A]), 2.0, 4, 1.0))  # a version-4 write
+    (group,) = build_groups(engine, buffer, [task()], [None], config())
+    assert (group.buffer_event, group.buffer_written) == ("none", False) and buffer.get("x").version == 4
+
+
 def test_rollout_supersedes_cache_superseded_removed_all_from_rollouts():
     roll = [t(61, -0.1), t(80, -0.5), t(63, -0.2), t(63, -0.2), t(64, -0.3)]  # last one: the top-up
     engine = ScriptedEngine({P: roll}, version=5)
