@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import random
+from pathlib import Path
 
 import pytest
 import torch
@@ -192,6 +193,28 @@ def test_seeds_reproduce_and_children_take_consecutive_seeds(base_engine, tiny_t
     assert mixed[1][0].token_ids == first[1].token_ids  # child 1 of seed 11 is seed 12, batch-independent
     different = base_engine.sample([SampleRequest(prefix, n=1, max_tokens=16, seed=99)])[0][0]
     assert different.token_ids != first[0].token_ids
+
+
+def test_a_multiprocess_engine_draws_by_this_processs_seeding(tiny_policy_dir):
+    """Where vLLM samples in a process of its own (multiprocess mode here; tensor parallelism on
+    GPUs), an unseeded request drew from that process's generators, seeded once at its start, so a
+    Ray shard's seeding of its actor process (services.ray_backend.shard_seed) did not reach them
+    and a retried shard drew anew (found by review). Each such request now takes a seed from this
+    process's torch generator: the same seeding draws the same. Its own process, as the mode is
+    fixed per process; the engine core's start takes about 20 s."""
+    import json
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "tests.actor.multiprocess_seeding", str(tiny_policy_dir)],
+                         capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[2])
+    lines = [line for line in run.stdout.splitlines() if line.startswith("{")]
+    assert lines, f"no result (rc {run.returncode}):\n{run.stderr[-3000:]}"
+    draws = json.loads(lines[-1])
+    assert draws["samples_elsewhere"]
+    assert draws["reseeded"] == draws["first"]  # the same seeding of this process, the same draw
+    assert draws["continued"] != draws["first"]  # and it is a random draw, not a fixed one
+    assert len({tuple(t) for t in draws["first"]}) == 3  # children draw apart (seed + child)
 
 
 def test_requests_sharing_a_long_prefix_hit_the_prefix_cache(base_engine, tiny_tokenizer):
