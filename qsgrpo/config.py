@@ -67,10 +67,34 @@ def check_redis_url(value: str) -> str:
     return value
 
 
+def toy_manifest(directory: Path) -> bool:
+    """Whether `directory` holds a toy build's `manifest.json` (a JSON object with a `config_hash`)."""
+    try:
+        manifest = json.loads((directory / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and "config_hash" in manifest
+
+
+def is_toy_build(directory: Path) -> bool:
+    """Whether `directory` is a toy policy build (`policy.build`): a folder of `TOY_BUILD_ENTRIES`
+    only, with a toy manifest."""
+    try:
+        return (directory.is_dir() and not directory.is_symlink() and toy_manifest(directory)
+                and all(e.name in TOY_BUILD_ENTRIES for e in directory.iterdir()))
+    except OSError:
+        return False
+
+
 class PolicyConfig(_Section):
     preset: Literal["tiny", "default"] = Field("default", description="Toy policy preset built when model_path is unset.")
     model_path: str | None = Field(None, min_length=1, description="Directory of an HF-format SFT policy; unset builds the toy policy.")
     cache_dir: str = Field(".cache/policy", min_length=1, description="Where the toy policy is built and reused.")
+
+    def build_dir(self) -> Path | None:
+        """`<cache_dir>/<preset>`, where the toy policy is built (and replaced whole by a rebuild);
+        None for a job on its own `model_path`."""
+        return None if self.model_path is not None else Path(self.cache_dir) / self.preset
 
     def foreign_build_dir(self) -> Path | None:
         """`<cache_dir>/<preset>` when the toy policy is to be built there and something other than a
@@ -78,20 +102,14 @@ class PolicyConfig(_Section):
         rather than delete, say, another run's out_dir. A toy build, whole or left half-deleted by a
         build that was replacing it, holds nothing but `TOY_BUILD_ENTRIES`, and a `manifest.json`
         it holds has a `config_hash`."""
-        if self.model_path is not None:
-            return None
-        root = Path(self.cache_dir) / self.preset
-        if not root.exists() and not root.is_symlink():
+        root = self.build_dir()
+        if root is None or not root.exists() and not root.is_symlink():
             return None
         if not root.is_dir() or root.is_symlink() or any(e.name not in TOY_BUILD_ENTRIES for e in root.iterdir()):
             return root
         if not (root / "manifest.json").exists():
             return None
-        try:
-            manifest = json.loads((root / "manifest.json").read_text())
-        except (OSError, ValueError):
-            return root
-        return None if isinstance(manifest, dict) and "config_hash" in manifest else root
+        return None if toy_manifest(root) else root
 
     def foreign_build_refusal(self) -> str | None:
         """Why a job must not build here (`foreign_build_dir`), or None: what the API's 422 and the

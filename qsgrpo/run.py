@@ -198,7 +198,20 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None, run_d
         samples = samples[: job.data.max_hard_samples]
     if not samples:
         raise ConfigRefused("no hard samples to train on")
+    refuse_repeated_ids(samples, "data.hard_split" if job.data.hard_split is not None else "the hard-sample selection")
     return samples
+
+
+def refuse_repeated_ids(samples: list[Sample], where: str) -> None:
+    """A sample id names one buffer entry B(xi) and one group per iteration (SPEC 4): a set that
+    holds an id twice would put both copies in one batch, whose second offer of the same tau* the
+    buffer refuses and `actor.groups` then counts as written again (found by review)."""
+    seen: set[str] = set()
+    for s in samples:
+        if s.sample_id in seen:
+            raise ConfigRefused(f"{where}: sample id {s.sample_id!r} appears more than once; every sample needs "
+                                "its own id (it keys the sample's buffer entry)")
+        seen.add(s.sample_id)
 
 
 def _select_into(cached: Path, job: JobConfig, engine, tokenizer, data_dir: Path) -> None:

@@ -231,8 +231,10 @@ def _train_and_record(registry: JobRegistry, job_id: str, train: TrainFn, config
         error = error_text(exc)
         ended = persist("the end", lambda: registry.end_unsuccessful(job_id, ["running"], error, where=where,
                                                                      finished_at=time.time()))
-        if ended is None:
-            log.warning("job %s is no longer running as this driver's (%s); its failure is not recorded", job_id, where)
+        if ended is None:  # or a write that landed before a lost reply, which persist then tried again
+            now = persist("the job", lambda: registry.get(job_id))
+            log.warning("job %s is %s (submission %s); this driver (%s) recorded no failure over it", job_id,
+                        now.state, now.submission_id, where)
         return 0 if ended == "cancelled" else 1
     summary = jsonable(dict(summary or {}))
     state = "cancelled" if summary.get("state") == "cancelled" else "succeeded"

@@ -301,10 +301,11 @@ class JobService:
         self.queued_grace_s = queued_grace_s
 
     def submit(self, config: JobConfig, job_id: str) -> JobRecord:
-        """Register `config` (paths already confined) as job `job_id`, claiming its out_dir
-        (registry.OutDirTaken if another job's), and start its driver."""
+        """Register `config` (paths already confined) as job `job_id`, claiming its out_dir and its
+        toy build directory (registry.OutDirTaken if either meets another job's), and start its driver."""
+        build_dir = config.policy.build_dir()
         record = self.registry.create(config.model_dump(mode="json"), config.name, config.iterations, job_id,
-                                      out_dir=config.out_dir)
+                                      out_dir=config.out_dir, build_dir=None if build_dir is None else str(build_dir))
         # Attempt 1 is claimed in one step, while the job is still queued and unlaunched: a cancel since
         # its registration leaves it cancelled and not launched.
         sid = submission_id(record, 1)
@@ -320,8 +321,8 @@ class JobService:
         try:
             self.launcher.submit(record.id, sid, resume=resume, name=record.name)
         except LaunchError as exc:  # fails this attempt only (not one a cancel and resume put there meanwhile)
-            self.registry.transition(record.id, ["queued"], "failed", where={"submission_id": sid}, error=str(exc),
-                                     finished_at=time.time())
+            self.registry.end_unsuccessful(record.id, ["queued"], str(exc), where={"submission_id": sid},
+                                           finished_at=time.time())
             raise
 
     def get(self, job_id: str) -> JobRecord:

@@ -17,7 +17,11 @@ the route can answer 422 naming the field. Rules:
   model's), nor have a non-empty `checkpoints/` (`holding_run`), and the registry gives each
   out_dir to one job only and refuses one inside or around another job's, written yet or not (a
   job in `D` clears `D/checkpoints`, which may be another job's out_dir: `registry.OutDirTaken`,
-  which also settles two submissions at once): both are 422s naming `out_dir`.
+  which also settles two submissions at once): both are 422s naming `out_dir`. Nor may it be, or
+  lie inside, a toy build directory (`in_a_build`): the job's own `<cache_dir>/<preset>`, a toy
+  build already there, or (the registry's claim) one another job builds into; and a job whose build
+  directory is or holds another job's out_dir is a 422 naming `policy.cache_dir` (found by review:
+  a build replaces its directory whole, and a run's files there make it no build to every job).
 - `policy.cache_dir`: where the toy policy is to be built (no `policy.model_path`), its
   `<cache_dir>/<preset>` must be a toy build (whole, or what a build that replaced it left) or not
   exist (`PolicyConfig.foreign_build_dir`): a build deletes what it finds there before moving
@@ -35,7 +39,8 @@ the route can answer 422 naming the field. Rules:
 A path that exists already must be of its field's kind (`wrong_kind`): `out_dir` and `cache_dir` a
 directory, `model_path` a directory with a `config.json`, `hard_split` a file (so `"."`, the data
 root, is none of the last two; `""` JobConfig refuses); one not there yet is left to the driver,
-which fails it by name.
+which fails it by name, unless an existing part of it is a file (`notes.txt/run`: it can never be
+made, and the driver failed naming no field).
 Reward names are checked by `JobConfig` itself (only registered rewards validate).
 """
 from __future__ import annotations
@@ -44,7 +49,7 @@ import math
 from pathlib import Path
 from typing import Any, Iterator
 
-from qsgrpo.config import BufferConfig, JobConfig
+from qsgrpo.config import BufferConfig, JobConfig, is_toy_build
 from services.registry import OutDirTaken
 
 PATH_FIELDS: tuple[tuple[str, ...], ...] = (
@@ -115,12 +120,31 @@ def holding_run(root: Path, out_dir: Path) -> Path | None:
     return None
 
 
-def out_dir_taken(value: str, taken: OutDirTaken) -> dict[str, Any]:
+def out_dir_taken(value: str, taken: OutDirTaken, cache_dir: str | None = None) -> dict[str, Any]:
     """The 422 error for an out_dir that job `taken.owner` writes, or that holds or lies inside
-    that job's (registry.OutDirTaken)."""
+    that job's, or that is or lies inside a toy build directory; or for a `cache_dir` whose build
+    directory is or holds a job's out_dir (registry.OutDirTaken; `value`, `cache_dir`: the body's)."""
+    if taken.kind == "in_build":
+        return _error(("out_dir",), f"out_dir {taken.whose}, which a build of the toy policy replaces whole: choose "
+                                    "another out_dir", "out_dir_in_a_build", value)
+    if taken.kind == "build_holds":
+        return _error(("policy", "cache_dir"), f"{taken}, which building the toy policy there would delete: name "
+                                               "another cache_dir", "cache_dir_holds_a_run", cache_dir)
     return _error(("out_dir",), f"out_dir {taken.whose} (a new job clears its out_dir's checkpoints, and no job's out_dir "
                                 "may lie inside another's): resume that job or choose another out_dir",
                   "out_dir_taken", value)
+
+
+def in_a_build(root: Path, out_dir: Path, build_dir: Path | None) -> Path | None:
+    """The toy build directory that `out_dir` (resolved) is or lies inside, or None: the job's own
+    (`build_dir`, which its start may build or rebuild) or one already built below `root` (a build
+    replaces that directory whole, and a run's files in it make it no build to every job on it)."""
+    for directory in (out_dir, *out_dir.parents):
+        if directory == root or not directory.is_relative_to(root):
+            return None
+        if directory == build_dir or is_toy_build(directory):
+            return directory
+    return None
 
 
 def nonfinite_numbers(data: Any, loc: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], float]]:
@@ -139,6 +163,9 @@ def wrong_kind(loc: tuple[str, ...], path: Path) -> tuple[str, str] | None:
     """(error type, message) when a path that exists already is not what its field needs (the
     driver would fail on it), else None. A path not there yet is left for the driver to report."""
     if not path.exists():
+        above = next((p for p in path.parents if p.exists()), None)
+        if above is not None and not above.is_dir():  # it can never be made
+            return f"{loc[-1]}_under_a_file", f"{above} is a file, so {path} cannot be made"
         return None
     if loc in (("out_dir",), ("policy", "cache_dir")) and not path.is_dir():
         return f"{loc[-1]}_not_a_directory", f"{path} exists and is not a directory"
@@ -187,6 +214,12 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
     confined = JobConfig.model_validate(data)
     if not errors and (refusal := confined.policy.foreign_build_refusal()) is not None:
         errors.append(_error(("policy", "cache_dir"), refusal, "cache_dir_not_a_build", config.policy.cache_dir))
+    build_dir = confined.policy.build_dir()
+    if not errors and (build := in_a_build(root, Path(confined.out_dir), build_dir)) is not None:
+        whose = "the job's own toy policy build directory" if build == build_dir else "a toy policy build directory"
+        errors.append(_error(("out_dir",), f"out_dir is or lies inside {whose} {build}, which a build replaces whole "
+                                           "(and a run's files there make it no build): choose another out_dir",
+                             "out_dir_in_a_build", config.out_dir))
     if "url" in config.buffer.model_fields_set and config.buffer.url != BufferConfig().url:
         errors.append(_error(("buffer", "url"), "the service's jobs use the service's Redis; leave buffer.url unset",
                              "buffer_url_not_allowed", config.buffer.url))

@@ -15,7 +15,13 @@ Layout (`P` = the configured prefix, default `qsgrpo`):
                         the same script that stores the job, so of two submissions at once only one
                         gets it);
 - `P:out_dirs:index`    sorted set of the claimed out_dirs (all score 0), for the lexical range
-                        that finds one inside a new out_dir without reading every claim.
+                        that finds one inside a new out_dir without reading every claim;
+- `P:builds`            hash, field = a toy policy build directory (`<cache_dir>/<preset>`, absolute)
+                        a job builds into, value = the first such job: a build replaces that
+                        directory whole, so no out_dir may be it or lie inside it, and a job whose
+                        build directory is or holds a claimed out_dir is refused (found by review:
+                        a job writing there made the build unusable to every job on it, or was
+                        deleted by it).
 
 State changes go through `transition`: one Lua script that applies the change only if the job is
 in one of the expected states (compare-and-set), so an API cancel and a driver start cannot both
@@ -116,41 +122,61 @@ def _encode(fields: dict[str, Any]) -> dict[str, str]:
 def new_job_id() -> str:
     return uuid.uuid4().hex[:12]
 
-# KEYS[1] = job hash, KEYS[2] = job index, KEYS[3] = out_dir claims, KEYS[4] = their lexical index;
-# ARGV = job id, creation time, out_dir ("" for none; absolute, resolved), then field/value pairs.
-# Returns "" once stored (also when this job already holds the claim: a retry), else {the id of the
-# job whose claim is in the way, its out_dir}: the same directory or one the new out_dir lies inside
-# (one lookup per parent), or one inside it (a range of the index: every member between "D/" and
-# "D0" starts with "D/", '0' being the byte after '/'). A member whose claim was freed with HDEL is
-# dropped from the index when met; an index missing beside claims (made before it) is rebuilt.
+# KEYS[1] = job hash, KEYS[2] = job index, KEYS[3] = out_dir claims, KEYS[4] = their lexical index,
+# KEYS[5] = toy-build claims; ARGV = job id, creation time, out_dir and build dir ("" for none;
+# absolute, resolved), then field/value pairs.
+# Returns "" once stored (also when this job already holds the claims: a retry), else {the id of
+# the job whose claim is in the way, its directory, the kind}:
+# - "out_dir": another job's out_dir is the new out_dir, one it lies inside (one lookup per parent),
+#   or one inside it (a range of the index: every member between "D/" and "D0" starts with "D/",
+#   '0' being the byte after '/');
+# - "in_build": the new out_dir is, or lies inside, a toy build directory a job builds into (a build
+#   replaces that directory whole);
+# - "build_holds": the new job's build directory is, or holds, another job's out_dir.
+# A member whose claim was freed with HDEL is dropped from the index when met; an index missing
+# beside claims (made before it) is rebuilt. A build claim keeps the first job that named it.
 _CREATE_LUA = """
-if ARGV[3] ~= '' then
-  local new = ARGV[3]
-  if redis.call('EXISTS', KEYS[4]) == 0 then
-    for _, dir in ipairs(redis.call('HKEYS', KEYS[3])) do redis.call('ZADD', KEYS[4], 0, dir) end
-  end
-  local path = new
-  while path ~= '' do
-    local owner = redis.call('HGET', KEYS[3], path)
-    if owner and owner ~= ARGV[1] then return {owner, path} end
-    path = string.match(path, '^(.*)/[^/]*$') or ''
-  end
-  local low = '[' .. new .. '/'
+local id, new, build = ARGV[1], ARGV[3], ARGV[4]
+local function parent(path) return string.match(path, '^(.*)/[^/]*$') or '' end
+local function claim_inside(dir)
+  local low = '[' .. dir .. '/'
   while true do
-    local found = redis.call('ZRANGEBYLEX', KEYS[4], low, '(' .. new .. '0', 'LIMIT', 0, 1)
-    if #found == 0 then break end
+    local found = redis.call('ZRANGEBYLEX', KEYS[4], low, '(' .. dir .. '0', 'LIMIT', 0, 1)
+    if #found == 0 then return nil end
     local owner = redis.call('HGET', KEYS[3], found[1])
     if not owner then
       redis.call('ZREM', KEYS[4], found[1])
-    elseif owner ~= ARGV[1] then
+    elseif owner ~= id then
       return {owner, found[1]}
     end
     low = '(' .. found[1]
   end
-  redis.call('HSET', KEYS[3], new, ARGV[1])
+end
+if (new ~= '' or build ~= '') and redis.call('EXISTS', KEYS[4]) == 0 then
+  for _, dir in ipairs(redis.call('HKEYS', KEYS[3])) do redis.call('ZADD', KEYS[4], 0, dir) end
+end
+if build ~= '' then
+  local owner = redis.call('HGET', KEYS[3], build)
+  if owner and owner ~= id then return {owner, build, 'build_holds'} end
+  local inner = claim_inside(build)
+  if inner then return {inner[1], inner[2], 'build_holds'} end
+end
+if new ~= '' then
+  local path = new
+  while path ~= '' do
+    local owner = redis.call('HGET', KEYS[3], path)
+    if owner and owner ~= id then return {owner, path, 'out_dir'} end
+    local builder = redis.call('HGET', KEYS[5], path)
+    if builder and builder ~= id then return {builder, path, 'in_build'} end
+    path = parent(path)
+  end
+  local inner = claim_inside(new)
+  if inner then return {inner[1], inner[2], 'out_dir'} end
+  redis.call('HSET', KEYS[3], new, id)
   redis.call('ZADD', KEYS[4], 0, new)
 end
-for i = 4, #ARGV, 2 do
+if build ~= '' then redis.call('HSETNX', KEYS[5], build, id) end
+for i = 5, #ARGV, 2 do
   redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1])
 end
 redis.call('ZADD', KEYS[2], ARGV[2], ARGV[1])
@@ -160,11 +186,15 @@ return ''
 
 class OutDirTaken(ValueError):
     """Another job already writes this out_dir (`claimed` == `out_dir`), one inside it, or one it
-    lies inside (`claimed`: that job's out_dir)."""
+    lies inside (`claimed`: that job's out_dir); `kind` "out_dir". Or, `kind` "in_build": the
+    out_dir is or lies inside `claimed`, the toy build directory of job `owner`; "build_holds": the
+    new job's build directory `build_dir` is or holds `claimed`, job `owner`'s out_dir."""
 
-    def __init__(self, out_dir: str, owner: str, claimed: str | None = None):
-        super().__init__(out_dir, owner, claimed)
+    def __init__(self, out_dir: str, owner: str, claimed: str | None = None, kind: str = "out_dir",
+                 build_dir: str | None = None):
+        super().__init__(out_dir, owner, claimed, kind)
         self.out_dir, self.owner, self.claimed = out_dir, owner, claimed or out_dir
+        self.kind, self.build_dir = kind, build_dir
 
     @property
     def relation(self) -> str:
@@ -176,11 +206,16 @@ class OutDirTaken(ValueError):
     @property
     def whose(self) -> str:
         """What follows "out_dir": "is job X's", or "holds" / "lies inside" "job X's out_dir D"."""
+        if self.kind == "in_build":
+            where = "is" if self.relation == "is" else "lies inside"
+            return f"{where} the toy policy build directory {self.claimed} (job {self.owner}'s)"
         if self.relation == "is":
             return f"is job {self.owner}'s"
         return f"{self.relation} job {self.owner}'s out_dir {self.claimed}"
 
     def __str__(self) -> str:
+        if self.kind == "build_holds":
+            return f"the toy policy build directory {self.build_dir} holds job {self.owner}'s out_dir {self.claimed}"
         return f"out_dir {self.out_dir} {self.whose}"
 
 
@@ -219,20 +254,24 @@ class JobRegistry:
         return bool(self._call(self._client.ping) if retry else self._client.ping())
 
     def create(self, config: dict[str, Any], name: str, iterations: int, job_id: str | None = None,
-               out_dir: str | None = None) -> JobRecord:
+               out_dir: str | None = None, build_dir: str | None = None) -> JobRecord:
         """Store a new queued job and index it; returns the record. With `out_dir`, the job also
         claims it, atomically: OutDirTaken (and nothing stored) if another job holds it, a directory
-        inside it or one it lies inside."""
+        inside it or one it lies inside, or if it is or lies inside a claimed toy build directory.
+        With `build_dir` (where the job builds its toy policy, which a build replaces whole), the
+        job claims that too, shared with every job that builds there: refused if it is or holds
+        another job's out_dir."""
         now = time.time()
         record = JobRecord(id=job_id or new_job_id(), name=name, state="queued", config=config,
                            iterations=iterations, created_at=now, updated_at=now)
         pairs = [item for field in _encode(record.model_dump()).items() for item in field]
         keys = [self._job_key(record.id), f"{self._prefix}:jobs", f"{self._prefix}:out_dirs",
-                f"{self._prefix}:out_dirs:index"]
-        taken = self._call(lambda: self._create_script(keys=keys, args=[record.id, now, out_dir or "", *pairs]))
+                f"{self._prefix}:out_dirs:index", f"{self._prefix}:builds"]
+        taken = self._call(lambda: self._create_script(keys=keys, args=[record.id, now, out_dir or "", build_dir or "",
+                                                                        *pairs]))
         if taken:
-            owner, claimed = (_text(v) for v in taken)
-            raise OutDirTaken(out_dir, owner, claimed)
+            owner, claimed, kind = (_text(v) for v in taken)
+            raise OutDirTaken(out_dir, owner, claimed, kind, build_dir)
         return record
 
     def get(self, job_id: str) -> JobRecord:

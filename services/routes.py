@@ -97,7 +97,7 @@ def create_job(config: JobConfig, settings: SettingsDep, jobs: JobsDep) -> JobCr
     try:
         record = jobs.submit(confined, job_id)
     except OutDirTaken as taken:
-        raise RequestValidationError([out_dir_taken(config.out_dir, taken)]) from None
+        raise RequestValidationError([out_dir_taken(config.out_dir, taken, config.policy.cache_dir)]) from None
     return JobCreated(id=record.id, state=record.state, submission_id=record.submission_id)
 
 

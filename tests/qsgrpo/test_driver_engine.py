@@ -145,3 +145,19 @@ def test_jobs_starting_at_once_select_once_and_read_one_selection(tmp_path, monk
         t.join(timeout=30)
     assert errors == [] and calls == [6]
     assert picked[0] == picked[1] == [s.sample_id for i, s in enumerate(pool) if i % 2 == 1]  # the invalid ones
+
+
+def test_a_hard_set_that_repeats_a_sample_id_is_refused(tmp_path):
+    """One id keys one buffer entry and one group per iteration: two copies in one batch made the
+    buffer refuse the second copy's equal tau*, which the group then counted as a second write
+    (found by review). The set is refused when loaded, naming the field."""
+    from driving.datasets import write_jsonl
+    from driving.scenes import generate_samples
+    from qsgrpo.config import ConfigRefused
+
+    samples = generate_samples(2, seed=3, split="train")
+    split = tmp_path / "hard.jsonl"
+    write_jsonl(split, [samples[0], samples[1], samples[0]])
+    with pytest.raises(ConfigRefused, match=f"data.hard_split: sample id '{samples[0].sample_id}' appears more"):
+        hard_samples(job(**{"data.hard_split": str(split)}), None, None, None)
+    assert len(hard_samples(job(**{"data.hard_split": str(split), "data.max_hard_samples": 2}), None, None, None)) == 2

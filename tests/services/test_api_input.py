@@ -146,6 +146,29 @@ def test_an_out_dir_is_one_jobs_only(api_factory):
         assert len(client.get("/jobs").json()["jobs"]) == 3
 
 
+def test_an_out_dir_and_a_toy_build_directory_never_meet_across_jobs(api_factory):
+    """A toy build replaces `<cache_dir>/<preset>` whole, and a run's files there make it no build to
+    every job on it. Job B building in shared/tiny (not there yet: its build takes minutes) and a job
+    A with out_dir shared/tiny were both accepted (found by review): A's checkpoints went with B's
+    build. Each job claims its build directory beside its out_dir, so either order is a 422 naming
+    the field that meets the other job's, and neither creates anything."""
+    api = api_factory(ray=False)
+    builds_in_shared = {"policy": {"preset": "tiny", "cache_dir": "shared"}}
+    with api.client() as client:
+        assert client.post("/jobs", json=builds_in_shared).status_code == 503  # registered, its launch failed
+        [builder] = client.get("/jobs").json()["jobs"]
+        for out_dir in ("shared/tiny", "shared/tiny/run1"):
+            errors = _errors(client.post("/jobs", json={"out_dir": out_dir}))
+            assert [(tuple(e["loc"]), e["type"]) for e in errors] == [(("body", "out_dir"), "out_dir_in_a_build")]
+            assert builder["id"] in errors[0]["msg"] and str(api.data_root / "shared" / "tiny") in errors[0]["msg"]
+        assert client.post("/jobs", json={"out_dir": "runs/tiny"}).status_code == 503
+        errors = _errors(client.post("/jobs", json={"policy": {"preset": "tiny", "cache_dir": "runs"}}))
+        assert [(tuple(e["loc"]), e["type"]) for e in errors] == [(("body", "policy", "cache_dir"),
+                                                                   "cache_dir_holds_a_run")]
+        assert errors[0]["input"] == "runs" and "runs/tiny" in errors[0]["msg"]
+        assert len(client.get("/jobs").json()["jobs"]) == 2
+
+
 def test_oversized_bodies_are_413_before_parsing(live):
     limit = int(live.env["QSGRPO_MAX_BODY_BYTES"])
     padded = json.dumps({"iterations": 0}) + " " * limit  # would be a 422 if it were parsed

@@ -635,3 +635,13 @@ def test_a_driver_that_cannot_start_a_job_being_cancelled_ends_it_cancelled(serv
     assert main(["--job-id", job.id, "--submission-id", job.submission_id], settings=settings) == 1
     now = service.registry.get(job.id)
     assert (now.state, now.cancel_requested, now.error) == ("cancelled", True, None)
+
+
+def test_a_launch_that_fails_as_a_cancel_lands_ends_the_job_cancelled(service, monkeypatch):
+    """The same race where the service records a failed launch (found by a review of the driver's fix)."""
+    service.launcher.fail_next = True
+    _cancel_lands_before(monkeypatch, 1)
+    with pytest.raises(LaunchError):
+        _submit(service, "race-launch")
+    [job] = service.registry.list()
+    assert (job.state, job.cancel_requested, job.error) == ("cancelled", True, None)

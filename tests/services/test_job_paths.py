@@ -157,3 +157,41 @@ def test_a_path_that_exists_must_be_of_its_fields_kind(tmp_path):
     assert confine_job_config(JobConfig.model_validate(fine), root, "x")[1] == []
     later = {"out_dir": "new/run", "policy": {"model_path": "models/later"}, "data": {"hard_split": "later.jsonl"}}
     assert confine_job_config(JobConfig.model_validate(later), root, "x")[1] == []
+
+
+def test_out_dir_may_not_be_or_lie_inside_a_toy_build_directory(tmp_path):
+    """`<cache_dir>/<preset>` is replaced whole by a build, and a run's config.json there makes it no
+    build to every job on it (the driver then refuses the cache_dir): an out_dir that is or lies
+    inside the job's own build directory, or a toy build already there, was accepted (found by
+    review). Claims between jobs are the registry's (test_job_registry.py)."""
+    root = tmp_path / "data"
+    build = root / ".cache" / "policy" / "default"
+    for entry in ("model", "data"):
+        (build / entry).mkdir(parents=True)
+    (build / "manifest.json").write_text('{"config_hash": "abc"}')
+    for body in ({"out_dir": ".cache/policy/default"}, {"out_dir": ".cache/policy/default/run1"},
+                 {"out_dir": "shared/default", "policy": {"cache_dir": "shared"}},  # its own, not built yet
+                 {"out_dir": "shared/tiny/x", "policy": {"cache_dir": "shared", "preset": "tiny"}},
+                 {"out_dir": ".cache/policy/default", "policy": {"preset": "tiny"}}):  # another preset's build
+        _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
+        assert [(e["loc"], e["type"]) for e in errors] == [(["body", "out_dir"], "out_dir_in_a_build")], body
+    for body in ({"out_dir": ".cache/policy"}, {"out_dir": "shared/default2", "policy": {"cache_dir": "shared"}},
+                 {"out_dir": "shared/default", "policy": {"cache_dir": "shared", "preset": "tiny"}},
+                 {"out_dir": "shared/default", "policy": {"cache_dir": "shared", "model_path": "m"},
+                  "data": {"hard_split": "h.jsonl"}}):  # a job on its own model builds nothing
+        assert confine_job_config(JobConfig.model_validate(body), root, "x")[1] == [], body
+
+
+def test_a_path_under_a_file_is_refused_with_the_field(tmp_path):
+    """`notes.txt/run`, with notes.txt a file, does not exist and can never be made: it was left to
+    the driver, which failed with NotADirectoryError naming no field (found by review)."""
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "notes.txt").write_text("x")
+    cases = [({"out_dir": "notes.txt/run"}, ["body", "out_dir"], "out_dir_under_a_file"),
+             ({"policy": {"cache_dir": "notes.txt/c"}}, ["body", "policy", "cache_dir"], "cache_dir_under_a_file"),
+             ({"data": {"hard_split": "notes.txt/a/h.jsonl"}}, ["body", "data", "hard_split"], "hard_split_under_a_file")]
+    for body, loc, kind in cases:
+        _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
+        assert [(e["loc"], e["type"]) for e in errors] == [(loc, kind)], body
+        assert "notes.txt is a file" in errors[0]["msg"]

@@ -175,6 +175,36 @@ def test_no_claimed_out_dir_lies_inside_another(registry):
                                                        "a", "c"]
 
 
+def test_no_out_dir_is_or_lies_inside_a_claimed_toy_build_directory_nor_the_reverse(registry):
+    """A toy build replaces `<cache_dir>/<preset>` whole when it finishes, and a run's files there make
+    it no build to any job on it (the driver refuses such a cache_dir). An out_dir there was accepted
+    (found by review): written while a job built there, its checkpoints went with the build; written
+    after, every job on that build failed. A job's build directory is claimed with its out_dir, shared
+    by every job that builds there, and the two may not meet either way; an out_dir holding a build
+    directory is fine (a job clears only its own files there)."""
+    registry.create({}, "builds", 1, "aaaaaaaaaaaa", out_dir="/data/jobs/a", build_dir="/data/shared/tiny")
+    registry.create({}, "same", 1, "bbbbbbbbbbbb", out_dir="/data/jobs/b", build_dir="/data/shared/tiny")  # shared
+    for out_dir in ("/data/shared/tiny", "/data/shared/tiny/run1"):
+        with pytest.raises(OutDirTaken) as in_build:
+            registry.create({}, "c", 1, "cccccccccccc", out_dir=out_dir)
+        assert (in_build.value.kind, in_build.value.owner, in_build.value.claimed) == \
+            ("in_build", "aaaaaaaaaaaa", "/data/shared/tiny")
+    assert "toy policy build directory /data/shared/tiny" in str(in_build.value)
+    registry.create({}, "around", 1, "dddddddddddd", out_dir="/data/shared")  # holds the build: allowed
+    registry.create({}, "elsewhere", 1, "eeeeeeeeeeee", out_dir="/data/runs/tiny")
+    for build_dir in ("/data/runs/tiny", "/data/runs", "/data"):  # is or holds another job's out_dir
+        with pytest.raises(OutDirTaken) as holds:
+            registry.create({}, "f", 1, "ffffffffffff", out_dir="/data/jobs/f", build_dir=build_dir)
+        assert holds.value.kind == "build_holds" and holds.value.build_dir == build_dir
+    assert str(holds.value).startswith("the toy policy build directory /data holds job ")
+    with pytest.raises(JobNotFound):
+        registry.get("ffffffffffff")  # a refused job leaves nothing, nor a build claim
+    registry.create({}, "g", 1, "gggggggggggg", out_dir="/data/jobs/g", build_dir="/data/other/tiny")
+    registry.create({}, "g", 1, "gggggggggggg", out_dir="/data/jobs/g", build_dir="/data/other/tiny")  # a retry
+    assert sorted(r.id for r in registry.list()) == ["aaaaaaaaaaaa", "bbbbbbbbbbbb", "dddddddddddd", "eeeeeeeeeeee",
+                                                     "gggggggggggg"]
+
+
 def test_a_claim_freed_with_hdel_no_longer_blocks_and_a_lost_index_is_rebuilt(registry, redis_server):
     """deploy/README: `redis-cli HDEL qsgrpo:out_dirs <dir>` frees a claim; the lexical index beside
     the claims (`P:out_dirs:index`, which finds a claimed directory inside a new out_dir) drops such
