@@ -17,11 +17,13 @@ the route can answer 422 naming the field. Rules:
   model's), nor have a non-empty `checkpoints/` (`holding_run`), and the registry gives each
   out_dir to one job only and refuses one inside or around another job's, written yet or not (a
   job in `D` clears `D/checkpoints`, which may be another job's out_dir: `registry.OutDirTaken`,
-  which also settles two submissions at once): both are 422s naming `out_dir`. Nor may it be, or
-  lie inside, a toy build directory (`in_a_build`): the job's own `<cache_dir>/<preset>`, a toy
-  build already there, or (the registry's claim) one another job builds into; and a job whose build
-  directory is or holds another job's out_dir is a 422 naming `policy.cache_dir` (found by review:
-  a build replaces its directory whole, and a run's files there make it no build to every job).
+  which also settles two submissions at once): both are 422s naming `out_dir`. Nor may it meet a
+  toy build directory (be it, or one lie inside the other; a build's lock file and temporary
+  directory beside it count as the build's), whether the job's own `<cache_dir>/<preset>`, a toy
+  build already there (`in_a_build`, `build_problem`) or one another job builds into (the
+  registry's claims, which also refuse nested build directories): 422s naming `out_dir`, or
+  `policy.cache_dir` where the job's build directory meets the claim (found by review: a build
+  replaces its directory whole, and a run's files there make it no build to every job on it).
 - `policy.cache_dir`: where the toy policy is to be built (no `policy.model_path`), its
   `<cache_dir>/<preset>` must be a toy build (whole, or what a build that replaced it left) or not
   exist (`PolicyConfig.foreign_build_dir`): a build deletes what it finds there before moving
@@ -46,6 +48,7 @@ Reward names are checked by `JobConfig` itself (only registered rewards validate
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -121,29 +124,53 @@ def holding_run(root: Path, out_dir: Path) -> Path | None:
 
 
 def out_dir_taken(value: str, taken: OutDirTaken, cache_dir: str | None = None) -> dict[str, Any]:
-    """The 422 error for an out_dir that job `taken.owner` writes, or that holds or lies inside
-    that job's, or that is or lies inside a toy build directory; or for a `cache_dir` whose build
-    directory is or holds a job's out_dir (registry.OutDirTaken; `value`, `cache_dir`: the body's)."""
-    if taken.kind == "in_build":
-        return _error(("out_dir",), f"out_dir {taken.whose}, which a build of the toy policy replaces whole: choose "
-                                    "another out_dir", "out_dir_in_a_build", value)
-    if taken.kind == "build_holds":
-        return _error(("policy", "cache_dir"), f"{taken}, which building the toy policy there would delete: name "
-                                               "another cache_dir", "cache_dir_holds_a_run", cache_dir)
+    """The 422 error for a job whose out_dir or toy build directory meets another job's claim
+    (registry.OutDirTaken), naming the field it names; `value`, `cache_dir`: the body's."""
+    if taken.kind in ("in_build", "holds_build"):
+        return _error(("out_dir",), f"{taken}; a build replaces its directory whole: choose another out_dir",
+                      "out_dir_in_a_build", value)
+    if taken.field == "policy.cache_dir":
+        reason = ("a job clears its out_dir's checkpoints, and a build replaces its directory whole"
+                  if taken.kind == "build_meets_out_dir" else "one build directory may be shared, not nested")
+        return _error(("policy", "cache_dir"), f"{taken} ({reason}): name another cache_dir",
+                      "cache_dir_meets_a_claim", cache_dir)
     return _error(("out_dir",), f"out_dir {taken.whose} (a new job clears its out_dir's checkpoints, and no job's out_dir "
                                 "may lie inside another's): resume that job or choose another out_dir",
                   "out_dir_taken", value)
 
 
 def in_a_build(root: Path, out_dir: Path, build_dir: Path | None) -> Path | None:
-    """The toy build directory that `out_dir` (resolved) is or lies inside, or None: the job's own
+    """The toy build directory (or its build's lock file or temporary directory beside it,
+    policy/build.py) that `out_dir` (resolved) is or lies inside, or None: the job's own
     (`build_dir`, which its start may build or rebuild) or one already built below `root` (a build
     replaces that directory whole, and a run's files in it make it no build to every job on it)."""
     for directory in (out_dir, *out_dir.parents):
         if directory == root or not directory.is_relative_to(root):
             return None
-        if directory == build_dir or is_toy_build(directory):
+        if any(d == build_dir or is_toy_build(d) for d in _builds_at(directory)):
             return directory
+    return None
+
+
+def _builds_at(directory: Path) -> list[Path]:
+    """The build directories whose directory, lock file or temporary build directory `directory` is."""
+    found = [directory]
+    if match := re.fullmatch(r"(.+)(\.lock|\.building-\d+)", directory.name):
+        found.append(directory.with_name(match.group(1)))
+    return found
+
+
+def build_problem(root: Path, out_dir: Path, build_dir: Path) -> str | None:
+    """Why the job's own toy build directory cannot be used beside its out_dir, or None: it lies
+    inside that out_dir (whose checkpoints a start clears), or inside a toy build below `root` (a
+    rebuild of which would delete it, and it makes that one no build)."""
+    if build_dir.is_relative_to(out_dir):
+        return f"the toy policy build directory {build_dir} lies inside the job's own out_dir {out_dir}"
+    for directory in build_dir.parents:
+        if directory == root or not directory.is_relative_to(root):
+            return None
+        if is_toy_build(directory):
+            return f"the toy policy build directory {build_dir} lies inside the toy policy build {directory}"
     return None
 
 
@@ -214,12 +241,16 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
     confined = JobConfig.model_validate(data)
     if not errors and (refusal := confined.policy.foreign_build_refusal()) is not None:
         errors.append(_error(("policy", "cache_dir"), refusal, "cache_dir_not_a_build", config.policy.cache_dir))
-    build_dir = confined.policy.build_dir()
-    if not errors and (build := in_a_build(root, Path(confined.out_dir), build_dir)) is not None:
-        whose = "the job's own toy policy build directory" if build == build_dir else "a toy policy build directory"
-        errors.append(_error(("out_dir",), f"out_dir is or lies inside {whose} {build}, which a build replaces whole "
-                                           "(and a run's files there make it no build): choose another out_dir",
+    build_dir, out = confined.policy.build_dir(), Path(confined.out_dir)
+    if not errors and (build := in_a_build(root, out, build_dir)) is not None:
+        whose = "the job's own toy policy build" if build_dir in _builds_at(build) else "a toy policy build"
+        errors.append(_error(("out_dir",), f"out_dir {out} is or lies inside {build}, {whose}'s directory, lock file "
+                                           "or temporary directory: a build replaces its directory whole, and a run's "
+                                           "files there make it no build; choose another out_dir",
                              "out_dir_in_a_build", config.out_dir))
+    elif not errors and build_dir is not None and (problem := build_problem(root, out, build_dir)) is not None:
+        errors.append(_error(("policy", "cache_dir"), f"{problem}: name another cache_dir", "cache_dir_meets_a_claim",
+                             config.policy.cache_dir))
     if "url" in config.buffer.model_fields_set and config.buffer.url != BufferConfig().url:
         errors.append(_error(("buffer", "url"), "the service's jobs use the service's Redis; leave buffer.url unset",
                              "buffer_url_not_allowed", config.buffer.url))

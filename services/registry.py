@@ -18,10 +18,13 @@ Layout (`P` = the configured prefix, default `qsgrpo`):
                         that finds one inside a new out_dir without reading every claim;
 - `P:builds`            hash, field = a toy policy build directory (`<cache_dir>/<preset>`, absolute)
                         a job builds into, value = the first such job: a build replaces that
-                        directory whole, so no out_dir may be it or lie inside it, and a job whose
-                        build directory is or holds a claimed out_dir is refused (found by review:
-                        a job writing there made the build unusable to every job on it, or was
-                        deleted by it).
+                        directory whole, and a job clears its out_dir's checkpoints, so no out_dir
+                        and build directory may meet (be one, or one inside the other; a build's
+                        lock file and temporary directory beside it count as its), nor two build
+                        directories nest (found by review: a job writing in a build made it
+                        unusable to every job on it, or was deleted by it);
+- `P:builds:index`      its lexical index, as `P:out_dirs:index`; `P:builds:filled` marks that the
+                        jobs registered before build claims existed have had theirs claimed.
 
 State changes go through `transition`: one Lua script that applies the change only if the job is
 in one of the expected states (compare-and-set), so an API cancel and a driver start cannot both
@@ -123,59 +126,106 @@ def new_job_id() -> str:
     return uuid.uuid4().hex[:12]
 
 # KEYS[1] = job hash, KEYS[2] = job index, KEYS[3] = out_dir claims, KEYS[4] = their lexical index,
-# KEYS[5] = toy-build claims; ARGV = job id, creation time, out_dir and build dir ("" for none;
-# absolute, resolved), then field/value pairs.
+# KEYS[5] = toy-build claims, KEYS[6] = their lexical index, KEYS[7] = the mark that KEYS[5] holds
+# the builds of the jobs registered before it existed; ARGV = job id, creation time, out_dir and
+# build dir ("" for none; absolute, resolved), then field/value pairs.
 # Returns "" once stored (also when this job already holds the claims: a retry), else {the id of
-# the job whose claim is in the way, its directory, the kind}:
+# the job whose claim is in the way, its directory, the kind} (`OutDirTaken.KINDS`):
 # - "out_dir": another job's out_dir is the new out_dir, one it lies inside (one lookup per parent),
 #   or one inside it (a range of the index: every member between "D/" and "D0" starts with "D/",
 #   '0' being the byte after '/');
-# - "in_build": the new out_dir is, or lies inside, a toy build directory a job builds into (a build
-#   replaces that directory whole);
-# - "build_holds": the new job's build directory is, or holds, another job's out_dir.
-# A member whose claim was freed with HDEL is dropped from the index when met; an index missing
-# beside claims (made before it) is rebuilt. A build claim keeps the first job that named it.
+# - "in_build" / "holds_build": the new out_dir is or lies inside a claimed build directory (or its
+#   build's lock file or temporary directory beside it, policy/build.py), or holds one;
+# - "build_meets_out_dir": the new build directory is, holds or lies inside another job's out_dir;
+# - "build_in_build": it lies inside, or holds, another build directory (one may be shared, not nested).
+# A member whose claim was freed with HDEL is dropped from its index when met; an index missing
+# beside claims (made before it) is rebuilt. A build claim keeps the first job that named it; the
+# builds of jobs registered before build claims existed are claimed once, from their configs.
 _CREATE_LUA = """
 local id, new, build = ARGV[1], ARGV[3], ARGV[4]
 local function parent(path) return string.match(path, '^(.*)/[^/]*$') or '' end
-local function claim_inside(dir)
+local function held_inside(hash, index, dir)
   local low = '[' .. dir .. '/'
   while true do
-    local found = redis.call('ZRANGEBYLEX', KEYS[4], low, '(' .. dir .. '0', 'LIMIT', 0, 1)
+    local found = redis.call('ZRANGEBYLEX', index, low, '(' .. dir .. '0', 'LIMIT', 0, 1)
     if #found == 0 then return nil end
-    local owner = redis.call('HGET', KEYS[3], found[1])
+    local owner = redis.call('HGET', hash, found[1])
     if not owner then
-      redis.call('ZREM', KEYS[4], found[1])
+      redis.call('ZREM', index, found[1])
     elseif owner ~= id then
       return {owner, found[1]}
     end
     low = '(' .. found[1]
   end
 end
+local function builder_at(path)
+  local owner = redis.call('HGET', KEYS[5], path)
+  if owner then return owner end
+  for _, pattern in ipairs({'^(.*)%.lock$', '^(.*)%.building%-%d+$'}) do
+    local dir = string.match(path, pattern)
+    if dir then
+      owner = redis.call('HGET', KEYS[5], dir)
+      if owner then return owner end
+    end
+  end
+  return nil
+end
+if new == '' and build == '' then
+elseif redis.call('EXISTS', KEYS[7]) == 0 then
+  local prefix = string.match(KEYS[1], '^(.*):job:[^:]*$')
+  for _, job in ipairs(redis.call('ZRANGE', KEYS[2], 0, -1)) do
+    local raw = redis.call('HGET', prefix .. ':job:' .. job, 'config')
+    local ok, config = pcall(cjson.decode, raw or 'null')
+    local policy = ok and type(config) == 'table' and config['policy'] or nil
+    if type(policy) == 'table' and (policy['model_path'] == nil or policy['model_path'] == cjson.null)
+        and type(policy['cache_dir']) == 'string' and type(policy['preset']) == 'string' then
+      local dir = policy['cache_dir'] .. '/' .. policy['preset']
+      redis.call('HSETNX', KEYS[5], dir, job)
+      redis.call('ZADD', KEYS[6], 0, dir)
+    end
+  end
+  redis.call('SET', KEYS[7], '1')
+end
 if (new ~= '' or build ~= '') and redis.call('EXISTS', KEYS[4]) == 0 then
   for _, dir in ipairs(redis.call('HKEYS', KEYS[3])) do redis.call('ZADD', KEYS[4], 0, dir) end
 end
+if build ~= '' and redis.call('EXISTS', KEYS[6]) == 0 then
+  for _, dir in ipairs(redis.call('HKEYS', KEYS[5])) do redis.call('ZADD', KEYS[6], 0, dir) end
+end
 if build ~= '' then
-  local owner = redis.call('HGET', KEYS[3], build)
-  if owner and owner ~= id then return {owner, build, 'build_holds'} end
-  local inner = claim_inside(build)
-  if inner then return {inner[1], inner[2], 'build_holds'} end
+  local path = build
+  while path ~= '' do
+    local owner = redis.call('HGET', KEYS[3], path)
+    if owner and owner ~= id then return {owner, path, 'build_meets_out_dir'} end
+    local other = redis.call('HGET', KEYS[5], path)
+    if other and path ~= build then return {other, path, 'build_in_build'} end
+    path = parent(path)
+  end
+  local inner = held_inside(KEYS[3], KEYS[4], build)
+  if inner then return {inner[1], inner[2], 'build_meets_out_dir'} end
+  inner = held_inside(KEYS[5], KEYS[6], build)
+  if inner then return {inner[1], inner[2], 'build_in_build'} end
 end
 if new ~= '' then
   local path = new
   while path ~= '' do
     local owner = redis.call('HGET', KEYS[3], path)
     if owner and owner ~= id then return {owner, path, 'out_dir'} end
-    local builder = redis.call('HGET', KEYS[5], path)
+    local builder = builder_at(path)
     if builder and builder ~= id then return {builder, path, 'in_build'} end
     path = parent(path)
   end
-  local inner = claim_inside(new)
+  local inner = held_inside(KEYS[3], KEYS[4], new)
   if inner then return {inner[1], inner[2], 'out_dir'} end
+  inner = held_inside(KEYS[5], KEYS[6], new)
+  if inner then return {inner[1], inner[2], 'holds_build'} end
   redis.call('HSET', KEYS[3], new, id)
   redis.call('ZADD', KEYS[4], 0, new)
 end
-if build ~= '' then redis.call('HSETNX', KEYS[5], build, id) end
+if build ~= '' then
+  redis.call('HSETNX', KEYS[5], build, id)
+  redis.call('ZADD', KEYS[6], 0, build)
+end
 for i = 5, #ARGV, 2 do
   redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1])
 end
@@ -184,39 +234,50 @@ return ''
 """
 
 
-class OutDirTaken(ValueError):
-    """Another job already writes this out_dir (`claimed` == `out_dir`), one inside it, or one it
-    lies inside (`claimed`: that job's out_dir); `kind` "out_dir". Or, `kind` "in_build": the
-    out_dir is or lies inside `claimed`, the toy build directory of job `owner`; "build_holds": the
-    new job's build directory `build_dir` is or holds `claimed`, job `owner`'s out_dir."""
+def relation(path: str, other: str) -> str:
+    """How directory `path` meets directory `other`: "is", "lies inside" or "holds"."""
+    if path == other:
+        return "is"
+    return "lies inside" if path.startswith(other.rstrip("/") + "/") else "holds"
 
-    def __init__(self, out_dir: str, owner: str, claimed: str | None = None, kind: str = "out_dir",
+
+class OutDirTaken(ValueError):
+    """A new job's out_dir or toy build directory meets another job's claim (`kind`, one of
+    `KINDS`; the registry's create script says when): `owner`'s directory `claimed`. `field` is the
+    config field the refusal names."""
+
+    KINDS = {"out_dir": "out_dir", "in_build": "out_dir", "holds_build": "out_dir",
+             "build_meets_out_dir": "policy.cache_dir", "build_in_build": "policy.cache_dir"}
+
+    def __init__(self, out_dir: str | None, owner: str, claimed: str | None = None, kind: str = "out_dir",
                  build_dir: str | None = None):
         super().__init__(out_dir, owner, claimed, kind)
         self.out_dir, self.owner, self.claimed = out_dir, owner, claimed or out_dir
         self.kind, self.build_dir = kind, build_dir
 
     @property
+    def field(self) -> str:
+        return self.KINDS[self.kind]
+
+    @property
     def relation(self) -> str:
-        """How the out_dir meets `owner`'s: "is", "holds" or "lies inside"."""
-        if self.claimed == self.out_dir:
-            return "is"
-        return "lies inside" if self.out_dir.startswith(self.claimed.rstrip("/") + "/") else "holds"
+        """How the refused directory (the out_dir, or the build directory) meets `claimed`."""
+        return relation(self.out_dir if self.field == "out_dir" else self.build_dir, self.claimed)
 
     @property
     def whose(self) -> str:
-        """What follows "out_dir": "is job X's", or "holds" / "lies inside" "job X's out_dir D"."""
-        if self.kind == "in_build":
-            where = "is" if self.relation == "is" else "lies inside"
-            return f"{where} the toy policy build directory {self.claimed} (job {self.owner}'s)"
+        """What follows the refused directory: "is job X's", or "holds" / "lies inside" "job X's out_dir
+        D", or the same of job X's toy build directory."""
+        if self.kind in ("in_build", "holds_build", "build_in_build"):
+            return f"{self.relation} {self.claimed}, which job {self.owner}'s toy policy build uses"
         if self.relation == "is":
-            return f"is job {self.owner}'s"
+            return f"is job {self.owner}'s" + ("" if self.field == "out_dir" else f" out_dir {self.claimed}")
         return f"{self.relation} job {self.owner}'s out_dir {self.claimed}"
 
     def __str__(self) -> str:
-        if self.kind == "build_holds":
-            return f"the toy policy build directory {self.build_dir} holds job {self.owner}'s out_dir {self.claimed}"
-        return f"out_dir {self.out_dir} {self.whose}"
+        if self.field == "out_dir":
+            return f"out_dir {self.out_dir} {self.whose}"
+        return f"the toy policy build directory {self.build_dir} {self.whose}"
 
 
 class JobRegistry:
@@ -257,16 +318,17 @@ class JobRegistry:
                out_dir: str | None = None, build_dir: str | None = None) -> JobRecord:
         """Store a new queued job and index it; returns the record. With `out_dir`, the job also
         claims it, atomically: OutDirTaken (and nothing stored) if another job holds it, a directory
-        inside it or one it lies inside, or if it is or lies inside a claimed toy build directory.
-        With `build_dir` (where the job builds its toy policy, which a build replaces whole), the
-        job claims that too, shared with every job that builds there: refused if it is or holds
-        another job's out_dir."""
+        inside it or one it lies inside, or if it meets a claimed toy build directory. With
+        `build_dir` (where the job builds its toy policy, which a build replaces whole), the job
+        claims that too, shared with every job that builds there: refused where it meets another
+        job's out_dir or lies inside or holds another build directory (`_CREATE_LUA`)."""
         now = time.time()
         record = JobRecord(id=job_id or new_job_id(), name=name, state="queued", config=config,
                            iterations=iterations, created_at=now, updated_at=now)
         pairs = [item for field in _encode(record.model_dump()).items() for item in field]
         keys = [self._job_key(record.id), f"{self._prefix}:jobs", f"{self._prefix}:out_dirs",
-                f"{self._prefix}:out_dirs:index", f"{self._prefix}:builds"]
+                f"{self._prefix}:out_dirs:index", f"{self._prefix}:builds", f"{self._prefix}:builds:index",
+                f"{self._prefix}:builds:filled"]
         taken = self._call(lambda: self._create_script(keys=keys, args=[record.id, now, out_dir or "", build_dir or "",
                                                                         *pairs]))
         if taken:

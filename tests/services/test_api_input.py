@@ -164,7 +164,7 @@ def test_an_out_dir_and_a_toy_build_directory_never_meet_across_jobs(api_factory
         assert client.post("/jobs", json={"out_dir": "runs/tiny"}).status_code == 503
         errors = _errors(client.post("/jobs", json={"policy": {"preset": "tiny", "cache_dir": "runs"}}))
         assert [(tuple(e["loc"]), e["type"]) for e in errors] == [(("body", "policy", "cache_dir"),
-                                                                   "cache_dir_holds_a_run")]
+                                                                   "cache_dir_meets_a_claim")]
         assert errors[0]["input"] == "runs" and "runs/tiny" in errors[0]["msg"]
         assert len(client.get("/jobs").json()["jobs"]) == 2
 

@@ -172,10 +172,19 @@ def test_out_dir_may_not_be_or_lie_inside_a_toy_build_directory(tmp_path):
     for body in ({"out_dir": ".cache/policy/default"}, {"out_dir": ".cache/policy/default/run1"},
                  {"out_dir": "shared/default", "policy": {"cache_dir": "shared"}},  # its own, not built yet
                  {"out_dir": "shared/tiny/x", "policy": {"cache_dir": "shared", "preset": "tiny"}},
-                 {"out_dir": ".cache/policy/default", "policy": {"preset": "tiny"}}):  # another preset's build
+                 {"out_dir": ".cache/policy/default", "policy": {"preset": "tiny"}},  # another preset's build
+                 {"out_dir": ".cache/policy/default.lock"}, {"out_dir": "shared/default.building-12/x",
+                                                             "policy": {"cache_dir": "shared"}}):  # beside a build
         _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
         assert [(e["loc"], e["type"]) for e in errors] == [(["body", "out_dir"], "out_dir_in_a_build")], body
-    for body in ({"out_dir": ".cache/policy"}, {"out_dir": "shared/default2", "policy": {"cache_dir": "shared"}},
+    for body in ({"out_dir": "runs/a", "policy": {"cache_dir": "runs/a/checkpoints"}},  # its start would delete it
+                 {"out_dir": ".cache/policy"},  # holds its own build directory
+                 {"policy": {"cache_dir": ".cache/policy/default/model"}},  # nested in a build on disk
+                 {"policy": {"cache_dir": ".cache/policy/default", "preset": "tiny"}}):
+        _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
+        assert [(e["loc"], e["type"]) for e in errors] == [(["body", "policy", "cache_dir"],
+                                                            "cache_dir_meets_a_claim")], body
+    for body in ({"out_dir": ".cache/other"}, {"out_dir": "shared/default2", "policy": {"cache_dir": "shared"}},
                  {"out_dir": "shared/default", "policy": {"cache_dir": "shared", "preset": "tiny"}},
                  {"out_dir": "shared/default", "policy": {"cache_dir": "shared", "model_path": "m"},
                   "data": {"hard_split": "h.jsonl"}}):  # a job on its own model builds nothing

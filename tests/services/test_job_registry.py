@@ -175,34 +175,68 @@ def test_no_claimed_out_dir_lies_inside_another(registry):
                                                        "a", "c"]
 
 
-def test_no_out_dir_is_or_lies_inside_a_claimed_toy_build_directory_nor_the_reverse(registry):
-    """A toy build replaces `<cache_dir>/<preset>` whole when it finishes, and a run's files there make
-    it no build to any job on it (the driver refuses such a cache_dir). An out_dir there was accepted
-    (found by review): written while a job built there, its checkpoints went with the build; written
-    after, every job on that build failed. A job's build directory is claimed with its out_dir, shared
-    by every job that builds there, and the two may not meet either way; an out_dir holding a build
-    directory is fine (a job clears only its own files there)."""
-    registry.create({}, "builds", 1, "aaaaaaaaaaaa", out_dir="/data/jobs/a", build_dir="/data/shared/tiny")
-    registry.create({}, "same", 1, "bbbbbbbbbbbb", out_dir="/data/jobs/b", build_dir="/data/shared/tiny")  # shared
-    for out_dir in ("/data/shared/tiny", "/data/shared/tiny/run1"):
-        with pytest.raises(OutDirTaken) as in_build:
-            registry.create({}, "c", 1, "cccccccccccc", out_dir=out_dir)
-        assert (in_build.value.kind, in_build.value.owner, in_build.value.claimed) == \
-            ("in_build", "aaaaaaaaaaaa", "/data/shared/tiny")
-    assert "toy policy build directory /data/shared/tiny" in str(in_build.value)
-    registry.create({}, "around", 1, "dddddddddddd", out_dir="/data/shared")  # holds the build: allowed
-    registry.create({}, "elsewhere", 1, "eeeeeeeeeeee", out_dir="/data/runs/tiny")
-    for build_dir in ("/data/runs/tiny", "/data/runs", "/data"):  # is or holds another job's out_dir
-        with pytest.raises(OutDirTaken) as holds:
-            registry.create({}, "f", 1, "ffffffffffff", out_dir="/data/jobs/f", build_dir=build_dir)
-        assert holds.value.kind == "build_holds" and holds.value.build_dir == build_dir
-    assert str(holds.value).startswith("the toy policy build directory /data holds job ")
+def _refused(registry, job_id, **dirs) -> OutDirTaken:
+    with pytest.raises(OutDirTaken) as refused:
+        registry.create({}, job_id, 1, job_id, **dirs)
     with pytest.raises(JobNotFound):
-        registry.get("ffffffffffff")  # a refused job leaves nothing, nor a build claim
-    registry.create({}, "g", 1, "gggggggggggg", out_dir="/data/jobs/g", build_dir="/data/other/tiny")
-    registry.create({}, "g", 1, "gggggggggggg", out_dir="/data/jobs/g", build_dir="/data/other/tiny")  # a retry
+        registry.get(job_id)  # a refused job leaves nothing, nor a claim
+    return refused.value
+
+
+def test_out_dirs_and_toy_build_directories_never_meet_and_builds_never_nest(registry):
+    """A toy build replaces `<cache_dir>/<preset>` whole when it finishes (after a lock file and a
+    temporary directory beside it), a job clears its out_dir's checkpoints at its start, and a run's
+    files in a build make it no build to every job on it. An out_dir there was accepted (found by
+    review): written while a job built there, its checkpoints went with the build; written after,
+    every job on that build failed; and the reverse orders, and nested builds, did the same. A job's
+    build directory is claimed with its out_dir, shared by every job that builds there, and no
+    claims may meet otherwise, in either order."""
+    registry.create({}, "a", 1, "aaaaaaaaaaaa", out_dir="/data/jobs/a", build_dir="/data/shared/tiny")
+    registry.create({}, "b", 1, "bbbbbbbbbbbb", out_dir="/data/jobs/b", build_dir="/data/shared/tiny")  # shared
+    for out_dir, relation in (("/data/shared/tiny", "is"), ("/data/shared/tiny/run1", "lies inside"),
+                              ("/data/shared/tiny.lock", "is"), ("/data/shared/tiny.building-77/x", "lies inside"),
+                              ("/data/shared", "holds")):
+        taken = _refused(registry, "cccccccccccc", out_dir=out_dir)
+        assert (taken.kind, taken.field, taken.owner) == (
+            "holds_build" if relation == "holds" else "in_build", "out_dir", "aaaaaaaaaaaa"), out_dir
+        assert str(taken).startswith(f"out_dir {out_dir} {relation} "), str(taken)
+    registry.create({}, "d", 1, "dddddddddddd", out_dir="/data/shared/tiny2")  # a sibling is no build's
+    registry.create({}, "e", 1, "eeeeeeeeeeee", out_dir="/data/runs/a")
+    for build_dir, kind in (("/data/runs/a", "build_meets_out_dir"), ("/data/runs", "build_meets_out_dir"),
+                            ("/data/runs/a/checkpoints/tiny", "build_meets_out_dir"),  # e's start would delete it
+                            ("/data/shared/tiny/tiny", "build_in_build"), ("/data/shared/tiny/model", "build_in_build"),
+                            ("/data/elsewhere", None)):
+        if kind is None:
+            registry.create({}, "f", 1, "ffffffffffff", out_dir="/data/jobs/f", build_dir=build_dir)
+            continue
+        taken = _refused(registry, "gggggggggggg", out_dir="/data/jobs/g", build_dir=build_dir)
+        assert (taken.kind, taken.field, taken.build_dir) == (kind, "policy.cache_dir", build_dir), build_dir
+    assert str(taken).startswith("the toy policy build directory /data/shared/tiny/model lies inside /data/shared/tiny")
+    taken = _refused(registry, "hhhhhhhhhhhh", out_dir="/data/jobs/h", build_dir="/data")  # holds claims of both kinds
+    assert taken.field == "policy.cache_dir" and taken.relation == "holds"
+    registry.create({}, "f", 1, "ffffffffffff", out_dir="/data/jobs/f", build_dir="/data/elsewhere")  # a retry
+    # and the other order: a build directory first, then an out_dir around it
+    registry.create({}, "i", 1, "iiiiiiiiiiii", out_dir="/data/jobs/i", build_dir="/data/runs2/x/checkpoints/tiny")
+    assert _refused(registry, "jjjjjjjjjjjj", out_dir="/data/runs2/x").kind == "holds_build"
     assert sorted(r.id for r in registry.list()) == ["aaaaaaaaaaaa", "bbbbbbbbbbbb", "dddddddddddd", "eeeeeeeeeeee",
-                                                     "gggggggggggg"]
+                                                     "ffffffffffff", "iiiiiiiiiiii"]
+
+
+def test_jobs_registered_before_build_claims_get_theirs_from_their_configs(registry, redis_server):
+    """Build claims came after out_dir claims: a registry holding jobs from before them claims those
+    jobs' build directories from their stored configs, once, before it judges a new job (found by
+    review: an old job, queued or resumed, had none, and an out_dir in its build passed)."""
+    client = redis.Redis.from_url(redis_server)
+    old = {"policy": {"preset": "tiny", "cache_dir": "/data/old", "model_path": None}}
+    own = {"policy": {"preset": "tiny", "cache_dir": "/data/own", "model_path": "/data/models/sft"}}
+    registry.create(old, "old", 1, "oooooooooooo", out_dir="/data/jobs/o")
+    registry.create(own, "own", 1, "pppppppppppp", out_dir="/data/jobs/p")  # on its own model: builds nothing
+    prefix = registry._prefix
+    client.delete(f"{prefix}:builds", f"{prefix}:builds:index", f"{prefix}:builds:filled")  # as before the change
+    taken = _refused(registry, "nnnnnnnnnnnn", out_dir="/data/old/tiny/run")
+    assert (taken.kind, taken.owner, taken.claimed) == ("in_build", "oooooooooooo", "/data/old/tiny")
+    registry.create({}, "new", 1, "qqqqqqqqqqqq", out_dir="/data/own/tiny")
+    assert client.hgetall(f"{prefix}:builds") == {b"/data/old/tiny": b"oooooooooooo"}
 
 
 def test_a_claim_freed_with_hdel_no_longer_blocks_and_a_lost_index_is_rebuilt(registry, redis_server):
