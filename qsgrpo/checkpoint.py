@@ -7,8 +7,15 @@ Layout: `<out_dir>/checkpoints/step_<n>/` holding the learner's state (`learner.
 by this job only, loaded with `weights_only=True`), the policy weights as safetensors (`policy/`, HF
 layout, what an engine or an evaluation loads), `meta.json` and, where given, `buffer.jsonl` (one
 `BufferEntry` JSON a line); `<out_dir>/checkpoints/latest` names the newest complete one. A
-checkpoint is written to a temporary directory and renamed into place, so a crash mid-write never
-leaves a half checkpoint as `latest`.
+checkpoint is written to a temporary directory, flushed to disk (every file and directory), renamed
+into place and the rename flushed, and only then named by `latest`: a crash mid-write, of the
+process or of the machine, never leaves a half checkpoint as `latest` (found by review: only
+`latest` itself was flushed, so after a power cut it could name a checkpoint whose files the disk
+had not yet received, and the job could not resume).
+
+The policy is saved from a CPU copy (`cpu_policy`): a learner's parameters are views of one flat
+buffer, which `save_pretrained` clones one by one on their device, the GPU an engine may share
+(found by review).
 """
 from __future__ import annotations
 
@@ -28,7 +35,7 @@ BUFFER_FILE = "buffer.jsonl"
 
 def write_atomic(path: str | Path, text: str) -> None:
     """Replace `path` with `text` so that a crash or a full disk leaves the old file or the new one,
-    never a cut one: written beside it, flushed to disk, then renamed over it."""
+    never a cut one: written beside it, flushed to disk, renamed over it, the rename flushed."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     try:
@@ -40,6 +47,28 @@ def write_atomic(path: str | Path, text: str) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    fsync_dir(path.parent)
+
+
+def fsync_dir(directory: Path) -> None:
+    """Flush `directory`'s entries (a rename or a new file in it) to disk."""
+    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root: Path) -> None:
+    """Flush every file under `root`, then every directory, deepest first, to disk."""
+    for directory, _, files in os.walk(root, topdown=False):
+        for name in files:
+            fd = os.open(Path(directory) / name, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fsync_dir(Path(directory))
 
 
 def checkpoint_dir(out_dir: str | Path) -> Path:
@@ -55,14 +84,24 @@ def save_checkpoint(out_dir: str | Path, step: int, learner, tokenizer, extra: d
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     torch.save(learner.state(), tmp / "learner.pt")
-    save_policy(learner.policy, tokenizer, tmp / "policy")
+    save_policy(_policy_to_save(learner), tokenizer, tmp / "policy")
     (tmp / "meta.json").write_text(json.dumps({"step": step, "version": learner.version, **(extra or {})}))
     if buffer_entries is not None:
         (tmp / BUFFER_FILE).write_text("".join(e.to_json() + "\n" for e in buffer_entries))
+    fsync_tree(tmp)
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
+    fsync_dir(root)
     write_atomic(root / "latest", final.name)
     return final
+
+
+def _policy_to_save(learner) -> torch.nn.Module:
+    """The learner's policy as a CPU module of its own (module docstring); a learner without
+    `cpu_policy` (the Ray learner, whose `policy` is such a copy already) gives its `policy`."""
+    copy_on_cpu = getattr(learner, "cpu_policy", None)
+    model = copy_on_cpu() if callable(copy_on_cpu) else None
+    return model if model is not None else learner.policy
 
 
 def latest_checkpoint(out_dir: str | Path) -> Path | None:

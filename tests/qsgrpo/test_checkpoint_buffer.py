@@ -276,3 +276,63 @@ def test_a_resume_may_not_change_the_held_out_set(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=r"eval_samples was 64, now 128"):
         run.run_training(load_config(overrides={**base, "eval_samples": 128}), resume=True)
     run.run_training(load_config(overrides={**base, "evaluate": True}), resume=True)  # on or off may change
+
+
+def test_a_checkpoint_is_on_disk_before_latest_names_it(job, monkeypatch):
+    """A power cut after `latest` names a checkpoint must find that checkpoint's files on disk: only
+    `latest` was flushed (fsync), so the disk could hold a `latest` naming a checkpoint whose
+    learner.pt it had not received yet, and the job could not resume (found by review). Recorded
+    here: every file and directory of the checkpoint is flushed before the rename that puts it in
+    place, the rename is flushed before `latest` is written, and `latest` after it is written."""
+    import os as os_module
+
+    import qsgrpo.checkpoint as checkpoint
+
+    events: list[tuple[str, str]] = []
+    fsync, replace = os_module.fsync, os_module.replace
+
+    def recording_fsync(fd):
+        events.append(("fsync", os_module.readlink(f"/proc/self/fd/{fd}")))
+        fsync(fd)
+
+    def recording_replace(src, dst):
+        events.append(("replace", str(dst)))
+        replace(src, dst)
+
+    monkeypatch.setattr(checkpoint.os, "fsync", recording_fsync)
+    monkeypatch.setattr(checkpoint.os, "replace", recording_replace)
+    final = save_checkpoint(job.out_dir, 4, make_learner(), StubTokenizer(), buffer_entries=[entry("a", 2.2)])
+    root = final.parent.resolve()
+    moved = events.index(("replace", str(final)))
+    tmp = str(root / ".tmp_step_4")
+    flushed_before = {path for kind, path in events[:moved] if kind == "fsync"}
+    written = {str(p).replace(str(final.resolve()), tmp) for p in final.resolve().rglob("*")}
+    assert written and written | {tmp} <= flushed_before  # every file and directory, before the rename
+    latest = events.index(("replace", str(root / "latest")))
+    assert ("fsync", str(root)) in events[moved:latest]  # the rename, before latest names it
+    assert events[-1] == ("fsync", str(root))  # and latest's own rename
+
+
+def test_a_checkpoint_saves_the_policy_without_a_copy_on_its_device(job, monkeypatch):
+    """The learner's parameters are views of one flat buffer, which `save_pretrained` took for shared
+    tensors and cloned one by one on their device, a GPU an engine may share (found by review). The
+    policy is now saved from a CPU copy of its own: nothing of the flat buffer is cloned."""
+    import torch
+
+    learner = make_learner()
+    flat = {p.untyped_storage().data_ptr() for p in learner.policy.parameters()}
+    assert len(flat) == 1  # one buffer (per dtype)
+    clone, cloned = torch.Tensor.clone, []
+
+    def recording_clone(tensor, *args, **kwargs):
+        cloned.append(tensor.untyped_storage().data_ptr())
+        return clone(tensor, *args, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "clone", recording_clone)
+    final = save_checkpoint(job.out_dir, 1, learner, StubTokenizer())
+    monkeypatch.undo()
+    assert not flat & set(cloned)
+    from learner.model import load_policy
+
+    saved = load_policy(final / "policy")
+    assert all(torch.equal(saved.state_dict()[k], v) for k, v in learner.policy.state_dict().items())
