@@ -47,6 +47,7 @@ Reward names are checked by `JobConfig` itself (only registered rewards validate
 """
 from __future__ import annotations
 
+import glob
 import math
 import re
 from pathlib import Path
@@ -166,6 +167,12 @@ def build_problem(root: Path, out_dir: Path, build_dir: Path) -> str | None:
     rebuild of which would delete it, and it makes that one no build)."""
     if build_dir.is_relative_to(out_dir):
         return f"the toy policy build directory {build_dir} lies inside the job's own out_dir {out_dir}"
+    lock = build_dir.with_name(f"{build_dir.name}.lock")
+    if lock.exists() and not lock.is_file():  # a build opens it as its lock file
+        return f"{lock}, the lock file of the toy policy build {build_dir}, is a directory"
+    for temporary in build_dir.parent.glob(f"{glob.escape(build_dir.name)}.building-*"):
+        if (temporary / "config.json").exists() or (temporary / "checkpoints").exists():  # a run, not a build's
+            return f"{temporary}, where the toy policy build {build_dir} builds, holds a run"
     for directory in build_dir.parents:
         if directory == root or not directory.is_relative_to(root):
             return None

@@ -144,10 +144,13 @@ def new_job_id() -> str:
 _CREATE_LUA = """
 local id, new, build = ARGV[1], ARGV[3], ARGV[4]
 local function parent(path) return string.match(path, '^(.*)/[^/]*$') or '' end
-local function held_inside(hash, index, dir)
-  local low = '[' .. dir .. '/'
+local function after(text)  -- the least string greater than every string that starts with `text`
+  return string.sub(text, 1, -2) .. string.char(string.byte(text, -1) + 1)
+end
+local function held_from(hash, index, prefix)  -- a claim (not this job's) starting with `prefix`
+  local low = '[' .. prefix
   while true do
-    local found = redis.call('ZRANGEBYLEX', index, low, '(' .. dir .. '0', 'LIMIT', 0, 1)
+    local found = redis.call('ZRANGEBYLEX', index, low, '(' .. after(prefix), 'LIMIT', 0, 1)
     if #found == 0 then return nil end
     local owner = redis.call('HGET', hash, found[1])
     if not owner then
@@ -157,6 +160,13 @@ local function held_inside(hash, index, dir)
     end
     low = '(' .. found[1]
   end
+end
+local function held_inside(hash, index, dir) return held_from(hash, index, dir .. '/') end
+-- a claim at a build's lock file or temporary directory beside it, or inside them
+local function held_beside(hash, index, dir)
+  local owner = redis.call('HGET', hash, dir .. '.lock')
+  if owner and owner ~= id then return {owner, dir .. '.lock'} end
+  return held_from(hash, index, dir .. '.lock/') or held_from(hash, index, dir .. '.building-')
 end
 local function builder_at(path)
   local owner = redis.call('HGET', KEYS[5], path)
@@ -197,13 +207,13 @@ if build ~= '' then
   while path ~= '' do
     local owner = redis.call('HGET', KEYS[3], path)
     if owner and owner ~= id then return {owner, path, 'build_meets_out_dir'} end
-    local other = redis.call('HGET', KEYS[5], path)
-    if other and path ~= build then return {other, path, 'build_in_build'} end
+    local other = path ~= build and builder_at(path)
+    if other then return {other, path, 'build_in_build'} end
     path = parent(path)
   end
-  local inner = held_inside(KEYS[3], KEYS[4], build)
+  local inner = held_inside(KEYS[3], KEYS[4], build) or held_beside(KEYS[3], KEYS[4], build)
   if inner then return {inner[1], inner[2], 'build_meets_out_dir'} end
-  inner = held_inside(KEYS[5], KEYS[6], build)
+  inner = held_inside(KEYS[5], KEYS[6], build) or held_beside(KEYS[5], KEYS[6], build)
   if inner then return {inner[1], inner[2], 'build_in_build'} end
 end
 if new ~= '' then

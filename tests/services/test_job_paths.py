@@ -184,6 +184,14 @@ def test_out_dir_may_not_be_or_lie_inside_a_toy_build_directory(tmp_path):
         _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
         assert [(e["loc"], e["type"]) for e in errors] == [(["body", "policy", "cache_dir"],
                                                             "cache_dir_meets_a_claim")], body
+    (root / "cli" / "tiny.lock").mkdir(parents=True)  # another run's directory where a build takes its lock
+    (root / "cli2" / "tiny.building-5" / "checkpoints").mkdir(parents=True)  # a run where it builds
+    (root / "cli3").mkdir()
+    (root / "cli3" / "tiny.lock").write_text("")  # a lock file, as a build leaves it: fine
+    for cache_dir, ok in (("cli", False), ("cli2", False), ("cli3", True)):
+        _, errors = confine_job_config(JobConfig.model_validate({"policy": {"cache_dir": cache_dir, "preset": "tiny"}}),
+                                       root, "x")
+        assert [e["type"] for e in errors] == ([] if ok else ["cache_dir_meets_a_claim"]), cache_dir
     for body in ({"out_dir": ".cache/other"}, {"out_dir": "shared/default2", "policy": {"cache_dir": "shared"}},
                  {"out_dir": "shared/default", "policy": {"cache_dir": "shared", "preset": "tiny"}},
                  {"out_dir": "shared/default", "policy": {"cache_dir": "shared", "model_path": "m"},

@@ -215,11 +215,26 @@ def test_out_dirs_and_toy_build_directories_never_meet_and_builds_never_nest(reg
     taken = _refused(registry, "hhhhhhhhhhhh", out_dir="/data/jobs/h", build_dir="/data")  # holds claims of both kinds
     assert taken.field == "policy.cache_dir" and taken.relation == "holds"
     registry.create({}, "f", 1, "ffffffffffff", out_dir="/data/jobs/f", build_dir="/data/elsewhere")  # a retry
+    # a build's lock file and temporary directory are the build's, whichever comes first (found by review)
+    registry.create({}, "k", 1, "kkkkkkkkkkkk", out_dir="/data/c/default.lock")
+    registry.create({}, "l", 1, "llllllllllll", out_dir="/data/c2/default.building-7")
+    registry.create({}, "m", 1, "mmmmmmmmmmmm", out_dir="/data/jobs/m", build_dir="/data/c3/default.lock/tiny")
+    registry.create({}, "n", 1, "nnnnnnnnnnnn", out_dir="/data/jobs/n", build_dir="/data/c4/default.building-9/tiny")
+    for build_dir, kind, claimed in (("/data/c/default", "build_meets_out_dir", "/data/c/default.lock"),
+                                     ("/data/c2/default", "build_meets_out_dir", "/data/c2/default.building-7"),
+                                     ("/data/c3/default", "build_in_build", "/data/c3/default.lock/tiny"),
+                                     ("/data/c4/default", "build_in_build", "/data/c4/default.building-9/tiny")):
+        taken = _refused(registry, "gggggggggggg", out_dir="/data/jobs/g", build_dir=build_dir)
+        assert (taken.kind, taken.claimed) == (kind, claimed), build_dir
+    assert _refused(registry, "gggggggggggg", out_dir="/data/jobs/g", build_dir="/data/c3/default.lock/tiny/x/tiny"
+                    ).kind == "build_in_build"
+    registry.create({}, "o", 1, "oooooooooooo", out_dir="/data/jobs/o", build_dir="/data/c/defaults")  # not beside
     # and the other order: a build directory first, then an out_dir around it
     registry.create({}, "i", 1, "iiiiiiiiiiii", out_dir="/data/jobs/i", build_dir="/data/runs2/x/checkpoints/tiny")
     assert _refused(registry, "jjjjjjjjjjjj", out_dir="/data/runs2/x").kind == "holds_build"
     assert sorted(r.id for r in registry.list()) == ["aaaaaaaaaaaa", "bbbbbbbbbbbb", "dddddddddddd", "eeeeeeeeeeee",
-                                                     "ffffffffffff", "iiiiiiiiiiii"]
+                                                     "ffffffffffff", "iiiiiiiiiiii", "kkkkkkkkkkkk", "llllllllllll",
+                                                     "mmmmmmmmmmmm", "nnnnnnnnnnnn", "oooooooooooo"]
 
 
 def test_jobs_registered_before_build_claims_get_theirs_from_their_configs(registry, redis_server):
