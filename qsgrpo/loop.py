@@ -17,7 +17,7 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Collection, Protocol, Sequence
 
 from actor.groups import Group
 from buffer.base import HighQualityBuffer
@@ -54,11 +54,14 @@ def minibatch(samples: Sequence[Sample], iteration: int, size: int, seed: int) -
 def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], tokenizer, *,
           start: int = 0, on_iteration: Callable[[int, dict], None] | None = None,
           should_stop: Callable[[], bool] | None = None, snapshot_buffer: HighQualityBuffer | None = None,
-          processor=None) -> dict:
+          processor=None, eos_ids: Collection[int] | None = None) -> dict:
     """Iterations `start` .. job.iterations-1; returns {"state", "step"}. `snapshot_buffer`: a buffer
     whose entries every checkpoint holds (an in-process one: a Redis buffer persists by itself).
     `processor`: a VLM policy's, which its checkpoints hold instead of the bare tokenizer (so that
-    a checkpoint loads as the policy it is)."""
+    a checkpoint loads as the policy it is). `eos_ids`: the ids a generation ends on (for
+    `clip_ratio`; `actor.vllm_engine.eos_token_ids`), by default the tokenizer's EOS."""
+    if eos_ids is None:
+        eos_ids = {i for i in [getattr(tokenizer, "eos_token_id", None)] if i is not None}
     out = Path(job.out_dir)
     metrics_path = out / "metrics.jsonl"
     hq = job.hq_threshold
@@ -81,7 +84,7 @@ def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], t
         step = iteration + 1
         update = {("optimizer_step" if k == "step" else k): v for k, v in update.items()
                   if k not in ("version", "groups", "responses")}
-        metrics = {**group_metrics(groups, hq, job.search.max_tokens, getattr(tokenizer, "eos_token_id", None)),
+        metrics = {**group_metrics(groups, hq, job.search.max_tokens, eos_ids),
                    **rollout_stats, **update, "step": step,
                    "version": learner.version, "buffer_size": rollouts.buffer_size(),
                    "tokens_generated": rollouts.generated_tokens() - tokens0,

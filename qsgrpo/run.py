@@ -443,8 +443,12 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
             evaluations["before"] = evaluate_sets(job, engine, tokenizer, data_dir, "before")
 
         callback = _with_progress(on_iteration, job, start) if progress else on_iteration
+        from actor.vllm_engine import eos_token_ids
+
         result = train(job, rollouts, learner, hard, tokenizer, start=start, on_iteration=callback, should_stop=should_stop,
-                       snapshot_buffer=snapshot, processor=p.processor)
+                       snapshot_buffer=snapshot, processor=p.processor,
+                       eos_ids=None if p.model_dir is None else
+                       eos_token_ids(str(p.model_dir), getattr(tokenizer, "eos_token_id", None)))
         if evaluates(job, data_dir) and result["state"] == "succeeded":
             if job.ray.backend == "ray":  # the driver's engine evaluates; it needs the final weights too
                 engine.load_weights(_fetch(learner.export_weights()), learner.version)

@@ -3,7 +3,7 @@
 A pure function of a job record and its metric series: one self-contained HTML page, no script,
 no CDN, so it works offline and behind any proxy. Each chart scales its own series to the plot
 box (x = iteration step, y = value, larger values higher); a missing or non-finite value breaks
-the line. Pages of jobs still active refresh themselves every 5 s.
+the line, and a value with none beside it is a dot. Pages of jobs still active refresh themselves every 5 s.
 """
 from __future__ import annotations
 
@@ -75,6 +75,9 @@ def chart_svg(title: str, series: Sequence[dict[str, Any]], keys: Sequence[str])
             coords = " ".join(f"{x:.2f},{y:.2f}" for x, y in run)
             parts.append(f'<polyline data-series="{key}" fill="none" stroke="{colour}" stroke-width="2" '
                          f'points="{coords}"/>')
+            if len(run) == 1:  # a line of one point draws nothing (butt caps): a dot instead (found by review)
+                parts.append(f'<circle data-series="{key}" cx="{run[0][0]:.2f}" cy="{run[0][1]:.2f}" r="3" '
+                             f'fill="{colour}"/>')
         parts.append(f'<text x="{LEFT + 8 + 150 * i}" y="{TOP + 16}" fill="{colour}">{key}</text>')
     parts.append("</svg>")
     return "".join(parts)

@@ -30,6 +30,7 @@ import argparse
 import importlib
 import inspect
 import logging
+import math
 import os
 import re
 import signal
@@ -57,7 +58,11 @@ def load_entry(entry: str) -> TrainFn:
 
 
 class RayMetrics:
-    """One `ray.util.metrics.Gauge` per metric name, created on first use, tagged with the job."""
+    """One `ray.util.metrics.Gauge` per metric name, created on first use, tagged with the job. A
+    Gauge cannot be unset, and Ray keeps exporting its last value: a metric an iteration does not
+    report (an update whose steps were all skipped reports no loss or KL) or reports as non-finite
+    (stored as null) is set to NaN, which Ray's agent does not export: a gap in Prometheus, as on the
+    job page (found by review: the previous iteration's loss and KL were exported as current)."""
 
     def __init__(self, job_id: str, job_name: str):
         from ray.util.metrics import Gauge
@@ -67,14 +72,19 @@ class RayMetrics:
         self._gauges: dict[str, Any] = {}
 
     def emit(self, step: int, metrics: dict[str, Any]) -> None:
+        reported = set()
         for name, value in {"step": step, **metrics}.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
-                continue
+            if isinstance(value, bool) or not (value is None or isinstance(value, (int, float))):
+                continue  # not a number (a list, a text): no gauge
             key = "qsgrpo_" + re.sub(r"[^A-Za-z0-9_]", "_", name)
             if key not in self._gauges:
                 self._gauges[key] = self._gauge_cls(key, description=f"QS-GRPO {name} per iteration",
                                                     tag_keys=tuple(self._tags))
-            self._gauges[key].set(float(value), tags=self._tags)
+            self._gauges[key].set(float(value) if value is not None and math.isfinite(value) else math.nan,
+                                  tags=self._tags)
+            reported.add(key)
+        for key in self._gauges.keys() - reported:
+            self._gauges[key].set(math.nan, tags=self._tags)
 
     def flush(self) -> None:
         """Wait 1.5 export intervals (Ray exports gauges every `metrics_report_interval_ms`, at least

@@ -32,5 +32,11 @@ def test_a_response_whose_eos_is_the_last_budgeted_token_ended_and_is_not_clippe
     ended = GroupMember((1,) * 5 + (eos,), "r", 1.0, (0.0,) * 6, "roll", 0, 0)  # EOS is token 6 of 6
     cut = _member(0.0, length=6)
     groups = [Group("a", (1,), [ended, cut], False, "grpo", "none")]
-    assert group_metrics(groups, hq_threshold=2.05, max_tokens=6, eos_id=eos)["clip_ratio"] == 1 / 2
+    assert group_metrics(groups, hq_threshold=2.05, max_tokens=6, eos_ids={eos})["clip_ratio"] == 1 / 2
     assert group_metrics(groups, hq_threshold=2.05, max_tokens=6)["clip_ratio"] == 1.0  # no EOS known
+    # the engine also ends on the generation config's EOS ids (Qwen-VL's <|endoftext|> beside
+    # <|im_end|>): one of those at the budget ended too (found by review: counted as cut)
+    other = GroupMember((1,) * 5 + (7,), "r", 1.0, (0.0,) * 6, "roll", 0, 0)  # ends on the config's EOS, 7
+    groups = [Group("a", (1,), [other, cut], False, "grpo", "none")]
+    assert group_metrics(groups, hq_threshold=2.05, max_tokens=6, eos_ids={eos, 7})["clip_ratio"] == 1 / 2
+    assert group_metrics(groups, hq_threshold=2.05, max_tokens=6, eos_ids={eos})["clip_ratio"] == 1.0

@@ -26,6 +26,7 @@ def expected_metrics(step: int) -> dict:
         "buffer_size": 2 * step,
         "buffer_hits": step // 2,
         "loss": float("nan") if step == 1 else 0.5 / step,
+        **({"grad_norm": 1.0 / step} if step <= 3 else {}),  # not reported later (an update's steps all skipped)
     }
 
 

@@ -105,6 +105,15 @@ def test_metrics_reach_ray_and_the_dashboard_page(api, ray_head):
         time.sleep(0.2)
     assert expected_metrics(5)["reward_mean"] in seen, f"final reward_mean never exported; saw {seen}"
     assert seen <= {expected_metrics(s)["reward_mean"] for s in range(1, 6)}
+    # A metric the last iteration did not report is a gap, not the value of an earlier one (a Gauge
+    # keeps its last value: found by review, steps 1-3's grad_norm was exported as current). The
+    # driver sets it NaN, which Ray's agent exports as no sample at all.
+    with urllib.request.urlopen(f"http://127.0.0.1:{ray_head.child.metrics_port}/metrics", timeout=10) as r:
+        exported = r.read().decode()
+    last = {name: re.findall(r'^ray_qsgrpo_' + name + r'\{[^}]*job_id="' + job_id + r'"[^}]*\} (\S+)$', exported, re.M)
+            for name in ("grad_norm", "loss")}
+    assert all(math.isnan(float(v)) for v in last["grad_norm"]), last
+    assert [float(v) for v in last["loss"]] == [expected_metrics(5)["loss"]], last
 
 
 def test_cancel_restart_resume(api_factory):

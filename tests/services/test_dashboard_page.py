@@ -36,6 +36,11 @@ def test_a_missing_value_breaks_the_line_and_text_is_escaped():
     series = [{"step": 1, "kl_mean": 0.1}, {"step": 2, "kl_mean": None}, {"step": 3, "kl_mean": 0.3}, {"step": 4, "kl_mean": 0.2}]
     page = render_dashboard(_record(state="failed", error="<script>alert(1)</script>"), series)
     assert [len(run) for run in _polylines(page, "kl_mean")] == [1, 2]
+    # a value with none beside it: a polyline of one point draws nothing, so it is a dot too (found by
+    # review: after step 1 every chart was empty, and an isolated value never showed)
+    assert re.findall(r'<circle data-series="kl_mean" cx="([^"]+)" cy="([^"]+)"', page) == [("64.00", "188.00")]
+    first = render_dashboard(_record(), series[:1])
+    assert re.findall(r'<circle data-series="kl_mean" cx="([^"]+)" cy="([^"]+)"', first) == [("344.00", "108.00")]
     assert "<script>" not in page and "&lt;script&gt;alert(1)&lt;/script&gt;" in page
     assert 'http-equiv="refresh"' not in page  # finished: no self-refresh
 
