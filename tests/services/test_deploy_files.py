@@ -3,6 +3,7 @@ start-up, Redis with AOF and a password, Ray's GCS off 6379, loopback-only publi
 from __future__ import annotations
 
 import json
+import re
 import os
 import subprocess
 from pathlib import Path
@@ -70,7 +71,13 @@ def test_ray_gcs_is_not_on_6379_and_published_ports_are_loopback(compose):
 
 
 def test_images_install_with_the_project_script_and_the_toy_job_file_matches():
-    assert "RUN ./scripts/install.sh" in (ROOT / "deploy" / "Dockerfile.cpu").read_text()
+    cpu = (ROOT / "deploy" / "Dockerfile.cpu").read_text()
+    assert "RUN ./scripts/install.sh" in cpu
+    # the CPU constraints pin local `+cpu` builds, which PyPI does not host: the image must name an
+    # index that does (found by review: with PyPI alone the image's install failed, ResolutionImpossible)
+    local_builds = re.findall(r"^(\S+)==\S+\+cpu$", (ROOT / "requirements" / "constraints-cpu.txt").read_text(), re.M)
+    assert local_builds == ["torch"]
+    assert re.search(r"PIP_EXTRA_INDEX_URL=https://download\.pytorch\.org/whl/cpu\b", cpu)
     gpu = (ROOT / "deploy" / "Dockerfile.gpu").read_text()
     assert "QSGRPO_DEVICE=gpu" in gpu and "RUN ./scripts/install.sh" in gpu
     assert json.loads((ROOT / "deploy" / "toy-job.json").read_text()) == TOY_JOB
