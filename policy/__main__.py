@@ -78,11 +78,30 @@ def _select_hard(args) -> int:
 
 
 def _render(args) -> int:
-    payload = json.loads(Path(args.eval).read_text())
+    try:
+        payload = json.loads(Path(args.eval).read_text())
+    except (OSError, ValueError) as exc:  # found by review: a traceback
+        print(f"--eval {args.eval}: cannot read it as JSON ({exc})", file=sys.stderr)
+        return 2
+    if not (isinstance(payload, dict) and isinstance(payload.get("metrics"), dict)
+            and isinstance(payload.get("run"), dict)):
+        print(f"--eval {args.eval}: not a JSON file written by `evaluate` (an object with 'run' and 'metrics')",
+              file=sys.stderr)
+        return 2
     if args.doc:
         Path(args.doc).write_text(ev.render_into(Path(args.doc).read_text(), payload))
     print(ev.format_markdown(payload))
     return 0
+
+
+def _existing(kind: str):
+    """An argparse type: a path that exists and is a file (`kind` "file") or a directory ("dir")."""
+    def check(value: str) -> str:
+        path = Path(value)
+        if not (path.is_file() if kind == "file" else path.is_dir()):
+            raise argparse.ArgumentTypeError(f"{value} is not an existing {'file' if kind == 'file' else 'directory'}")
+        return value
+    return check
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -99,8 +118,8 @@ def _parser() -> argparse.ArgumentParser:
     for name, func, help_ in (("evaluate", _evaluate, "greedy evaluation of a checkpoint over a split (SPEC 7)"),
                               ("select-hard", _select_hard, "write the hard subset of a split (SPEC 7)")):
         e = sub.add_parser(name, help=help_)
-        e.add_argument("--model", required=True, help="Hugging Face checkpoint directory")
-        e.add_argument("--split", required=True, help="JSONL split of samples")
+        e.add_argument("--model", required=True, type=_existing("dir"), help="Hugging Face checkpoint directory")
+        e.add_argument("--split", required=True, type=_existing("file"), help="JSONL split of samples")
         e.add_argument("--benchmark", choices=ev.BENCHMARKS, required=True)
         e.add_argument("--out", required=True, help="metrics JSON (evaluate) or hard-subset JSONL (select-hard)")
         e.add_argument("--limit", type=int, default=0, help="only the first N samples (0: all)")
@@ -111,8 +130,8 @@ def _parser() -> argparse.ArgumentParser:
             e.add_argument("--pdms-threshold", type=float, default=ev.HARD_PDMS, help="NAVSIM-style: PDMS below this")
             e.add_argument("--report", help="also write the metrics and per-sample records as JSON")
     r = sub.add_parser("render", help="print an evaluate JSON as a Markdown table (optionally into a doc)")
-    r.add_argument("--eval", required=True, help="JSON written by `evaluate`")
-    r.add_argument("--doc", help="Markdown file whose toy-policy-eval block is replaced by the table")
+    r.add_argument("--eval", required=True, type=_existing("file"), help="JSON written by `evaluate`")
+    r.add_argument("--doc", type=_existing("file"), help="Markdown file whose toy-policy-eval block is replaced by the table")
     r.set_defaults(func=_render)
     return p
 

@@ -26,18 +26,20 @@ def parse_overrides(pairs: list[str]) -> dict:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise SystemExit(f"--set expects key=value, got {pair!r}")
+            raise ValueError(f"--set expects key=value, got {pair!r}")
         key = key.strip()
+        # Into a text field, `name=2024`, `out_dir=on`, `out_dir=runs/exp #3` or `out_dir=@runs` mean the
+        # text as written (YAML would read a number, a boolean, `runs/exp` and a comment, or refuse it);
+        # null still unsets, a YAML-quoted value is unquoted, and an empty one is the empty text, which
+        # a path field refuses (found by review: `policy.model_path=$MODEL` with MODEL unset unset the
+        # field, and the job quietly built the toy policy instead)
+        if _text_field(key) and not _yaml_quoted(value) and value.strip() not in ("null", "Null", "NULL", "~"):
+            out[key] = value
+            continue
         try:
-            parsed = parse_yaml(value)  # numbers, booleans and null parse as such (qsgrpo.config.ConfigLoader)
+            out[key] = parse_yaml(value)  # numbers, booleans and null parse as such (qsgrpo.config.ConfigLoader)
         except yaml.YAMLError as err:
             raise ValueError(f"--set {key}: {value!r} is not a value ({getattr(err, 'problem', None) or err})") from None
-        # ... except into a text field, where `name=2024`, `out_dir=on` or `out_dir=runs/exp #3` mean the
-        # text as written (YAML would read a number, a boolean, and `runs/exp` and a comment); null still
-        # unsets, and a YAML-quoted value is unquoted
-        if parsed is not None and _text_field(key) and not _yaml_quoted(value):
-            parsed = value
-        out[key] = parsed
     return out
 
 

@@ -50,6 +50,10 @@ class _Section(BaseModel):
         return value
 
 
+# The fields of a JobConfig that name files or directories (section, field).
+PATH_FIELDS: tuple[tuple[str, ...], ...] = (
+    ("out_dir",), ("policy", "cache_dir"), ("policy", "model_path"), ("data", "hard_split"),
+)
 TOY_BUILD_ENTRIES = frozenset({"manifest.json", "data", "model"})  # what policy.build writes into <cache_dir>/<preset>
 
 
@@ -319,6 +323,9 @@ class ConfigLoader(yaml.SafeLoader):
     def construct_mapping(self, node, deep=False):
         seen = set()
         for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                raise yaml.constructor.ConstructorError(None, None, "YAML merge keys (<<) are not supported in a "
+                                                        "job config: write the fields out", key_node.start_mark)
             key = self.construct_object(key_node, deep=deep)
             if isinstance(key, typing.Hashable):
                 if key in seen:
@@ -336,7 +343,15 @@ ConfigLoader.add_implicit_resolver(_INT, re.compile(r"^[-+]?[0-9]+$"), list("-+0
 ConfigLoader.add_implicit_resolver(
     _FLOAT, re.compile(r"^[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?$|^[-+]?\.(?:inf|Inf|INF)$|^\.(?:nan|NaN|NAN)$"),
     list("-+0123456789."))
-ConfigLoader.add_constructor(_INT, lambda loader, node: int(loader.construct_scalar(node), 10))
+def _construct_int(loader, node):
+    try:
+        return int(loader.construct_scalar(node), 10)
+    except ValueError as exc:  # past Python's 4300-digit limit: a YAML error, with its line
+        raise yaml.constructor.ConstructorError(None, None, f"an integer this long is not a value ({exc})",
+                                                node.start_mark) from None
+
+
+ConfigLoader.add_constructor(_INT, _construct_int)
 
 
 def parse_yaml(text: str):

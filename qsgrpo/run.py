@@ -25,7 +25,7 @@ from driving.datasets import load_jsonl, write_jsonl
 from driving.schema import Sample
 from qsgrpo import jsondata
 from qsgrpo.checkpoint import write_atomic
-from qsgrpo.config import ConfigRefused, JobConfig, check_redis_url
+from qsgrpo.config import PATH_FIELDS, ConfigRefused, JobConfig, check_redis_url
 from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine
 from qsgrpo.loop import resume_step, train
 
@@ -379,9 +379,13 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
         return
     try:
         before = JobConfig.model_validate_json(saved_config.read_text())
+    except OSError as exc:  # e.g. a directory of that name, or no permission
+        raise ConfigRefused(f"cannot resume: {saved_config} cannot be read ({exc.strerror or exc})") from None
     except ValueError as exc:
         raise ConfigRefused(f"cannot resume: {saved_config} is not a valid job config any more ({exc})") from None
-    old, new = _flat(before.model_dump(mode="json")), _flat(job.model_dump(mode="json"))
+    # a path is the same path however spelled (`runs/x/`, `./runs/x`, absolute): found by review, a
+    # trailing slash from tab completion refused the resume
+    old, new = (_flat(_same_paths(c.model_dump(mode="json"))) for c in (before, job))
     changed = sorted(k for k in old.keys() | new.keys()
                      if old.get(k) != new.get(k) and not any(k == a or (a.endswith(".") and k.startswith(a))
                                                              for a in RESUMABLE_CHANGES))
@@ -400,6 +404,17 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
             "raise iterations, not lower them; start a new run in another out_dir to change the rest)")
 
 
+def _same_paths(config: dict) -> dict:
+    """`config` (a dumped JobConfig) with each path field resolved from the working directory."""
+    for *sections, leaf in PATH_FIELDS:
+        parent = config
+        for part in sections:
+            parent = parent[part]
+        if isinstance(parent.get(leaf), str):
+            parent[leaf] = str(Path(parent[leaf]).resolve())
+    return config
+
+
 def _flat(tree: dict, prefix: str = "") -> dict:
     flat = {}
     for key, value in tree.items():
@@ -416,6 +431,8 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
     started = time.time()
     out = Path(job.out_dir)
     refuse_unusable_buffer_url(job)  # before the run's files are touched
+    if (blocked := next((p for p in (out, *out.parents) if p.exists()), None)) is not None and not blocked.is_dir():
+        raise ConfigRefused(f"out_dir: {blocked} is a file, so {out} cannot be the run's directory")
     if resume:
         refuse_changed_resume(job, out / "config.json")
     else:

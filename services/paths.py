@@ -53,12 +53,9 @@ import re
 from pathlib import Path
 from typing import Any, Iterator
 
-from qsgrpo.config import BufferConfig, JobConfig, is_toy_build
+from qsgrpo.config import PATH_FIELDS, BufferConfig, JobConfig, is_toy_build
 from services.registry import OutDirTaken
 
-PATH_FIELDS: tuple[tuple[str, ...], ...] = (
-    ("out_dir",), ("policy", "cache_dir"), ("policy", "model_path"), ("data", "hard_split"),
-)
 
 
 def _error(loc: tuple[str, ...], msg: str, kind: str, value: Any) -> dict[str, Any]:

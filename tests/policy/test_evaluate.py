@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -152,3 +153,21 @@ def test_render_replaces_only_the_marked_block():
     assert render_into(once, payload) == once == doc.replace("stale", format_markdown(payload))
     with pytest.raises(ValueError):
         render_into("no markers", payload)
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["render", "--eval", "nothere.json"], "argument --eval: nothere.json is not an existing file"),
+    (["render", "--eval", "list.json"], "not a JSON file written by `evaluate`"),
+    (["render", "--eval", "bad.json"], "cannot read it as JSON"),
+    (["evaluate", "--model", ".", "--split", "nothere.jsonl", "--benchmark", "navsim", "--out", "o.json"],
+     "argument --split: nothere.jsonl is not an existing file"),
+    (["select-hard", "--model", "nodir", "--split", "list.json", "--benchmark", "navsim", "--out", "h.jsonl"],
+     "argument --model: nodir is not an existing directory"),
+])
+def test_a_bad_input_file_is_one_error_line_and_exit_2(tmp_path, args, expected):
+    """Found by review: each of these was a traceback (FileNotFoundError, TypeError)."""
+    (tmp_path / "list.json").write_text("[]")
+    (tmp_path / "bad.json").write_text("{")
+    done = subprocess.run([sys.executable, "-m", "policy", *args], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path, env={"PYTHONPATH": str(Path(__file__).resolve().parents[2]), "PATH": "/usr/bin:/bin"})
+    assert done.returncode == 2 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr

@@ -1,6 +1,7 @@
 """`qsgrpo config`: a bad config file or override is one line naming the problem and exit 2, not a traceback."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -105,3 +106,64 @@ def test_a_refused_resume_is_one_error_line_not_a_traceback(tmp_path):
     assert done.returncode == 2, done.stderr[-2000:]
     assert "config error: cannot resume with a changed config: search.k was 3, now 6" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("sets, expected", [
+    (["iterations"], "config error: --set expects key=value, got 'iterations'"),  # was exit 1, no prefix
+    (["policy.model_path=", "data.hard_split=h.jsonl"], "config error at policy.model_path: String should have at "
+                                                        "least 1 character"),  # was unset: the toy policy
+    (["out_dir="], "config error at out_dir: String should have at least 1 character"),
+    ([f"seed={'9' * 5000}"], "--set seed: '" + "9" * 5000 + "' is not a value (an integer this long"),
+])
+def test_malformed_and_empty_overrides_are_refused_naming_the_field(tmp_path, sets, expected):
+    done = qsgrpo_config(*[a for s in sets for a in ("--set", s)], cwd=tmp_path)
+    assert done.returncode == 2 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_a_text_field_takes_any_text_as_written(tmp_path):
+    """Text YAML cannot read plainly (`@`, `%`, a backquote, `!`, two `: `) was refused as "not a value"."""
+    values = ["@runs/x", "%runs", "`x`", "!x", "runs/a: b: c"]
+    for value in values:
+        done = qsgrpo_config("--set", f"out_dir={value}", cwd=tmp_path)
+        assert done.returncode == 0 and f'"out_dir": {json.dumps(value)}' in done.stdout, (value, done.stderr)
+
+
+@pytest.mark.parametrize("yaml_text, expected", [
+    ("search:\n  <<: {k: 3}\n  b: 2\n", "YAML merge keys (<<) are not supported"),  # was a constructor error
+    (f"seed: {'9' * 5000}\n", "an integer this long is not a value"),  # was Python's digit-limit error, no line
+])
+def test_yaml_a_config_cannot_hold_is_named_with_its_line(tmp_path, yaml_text, expected):
+    (tmp_path / "job.yaml").write_text(yaml_text)
+    done = qsgrpo_config("--config", "job.yaml", cwd=tmp_path)
+    assert done.returncode == 2 and expected in done.stderr and "line" in done.stderr, done.stderr
+
+
+def _train(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "qsgrpo.cli", "train", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=300, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+
+
+def test_a_run_directory_that_cannot_be_one_is_refused_before_any_work(tmp_path):
+    """Found by review: an out_dir that is a file, or a run whose config.json is a directory, was a
+    traceback (NotADirectoryError, IsADirectoryError)."""
+    (tmp_path / "afile").write_text("x")
+    for out_dir in ("afile", "afile/run"):
+        done = _train("--set", f"out_dir={out_dir}", cwd=tmp_path)
+        assert done.returncode == 2 and "config error: out_dir: " in done.stderr and "is a file" in done.stderr
+        assert "Traceback" not in done.stderr, done.stderr[-2000:]
+    (tmp_path / "r1" / "config.json").mkdir(parents=True)
+    done = _train("--resume", "--set", "out_dir=r1", cwd=tmp_path)
+    assert done.returncode == 2 and "config.json cannot be read" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_resume_takes_its_out_dir_however_spelled(tmp_path):
+    """A trailing slash (tab completion) or a relative spelling of the run's own out_dir was a changed
+    config (found by review): paths compare resolved. The refusal here is for search.k only."""
+    run = tmp_path / "rr"
+    run.mkdir()
+    saved = qsgrpo_config("--set", f"out_dir={run}", "--set", "search.k=3", cwd=tmp_path)
+    (run / "config.json").write_text(saved.stdout)
+    for spelling in (f"{run}/", "rr", "./rr/"):
+        done = _train("--resume", "--set", f"out_dir={spelling}", cwd=tmp_path)
+        assert done.returncode == 2 and "cannot resume with a changed config: search.k was 3, now 6 (" in done.stderr
+        assert "out_dir was" not in done.stderr, done.stderr[-2000:]
