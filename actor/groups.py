@@ -35,6 +35,7 @@ Settled points:
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from typing import Sequence
@@ -117,7 +118,9 @@ def compose(pool: Sequence[GroupMember], eligible: Sequence[GroupMember], g: int
         if m.reward > star.reward:
             star = m
     rest = [m for m in unique(eligible) if m.text != star.text]
-    rest = sorted(rest, key=lambda m: -m.confidence)  # stable: earlier first among equal confidence
+    # stable: earlier first among equal confidence; a non-finite one (a NaN log-prob) ranks last, as
+    # a NaN key left the whole order arbitrary (found by review)
+    rest = sorted(rest, key=lambda m: -m.confidence if math.isfinite(m.confidence) else math.inf)
     return [star] + rest[: g - 1]
 
 

@@ -183,11 +183,19 @@ class ReasoningTree:
         return node.expanded and all(self.is_exhausted(e.child) for e in node.edges)
 
     def priors(self, node: Node) -> list[float]:
-        """P_old(u|s) for s's edges in creation order: softmax of mean (geometric) or sum log-probs."""
+        """P_old(u|s) for s's edges in creation order: softmax of mean (geometric) or sum log-probs.
+
+        A non-finite score (a NaN or +inf log-prob from the engine) counts as -inf, probability 0, and
+        if no edge's is finite the prior is uniform: one such edge made every sibling's prior NaN, so
+        no edge won the PUCT argmax and the sample's search ended as if its tree were exhausted
+        (found by review)."""
         if not node.edges:
             return []
         scores = [e.mean_logprob if self.prior == "geometric" else e.sum_logprob for e in node.edges]
+        scores = [s if math.isfinite(s) else -math.inf for s in scores]
         top = max(scores)
+        if top == -math.inf:
+            return [1.0 / len(scores)] * len(scores)
         weights = [math.exp(s - top) for s in scores]
         total = sum(weights)
         return [w / total for w in weights]

@@ -271,8 +271,10 @@ class VLLMEngine:
             return [out for prompt, param in zip(prompts, params) for out in self._generate([prompt], [param])]
 
     def _no_room(self) -> Completion:
+        # the engine ran no prefix for it: 0 prompt tokens (found by review: the search counted the
+        # prefix's ids as requested, lowering its cache-hit ratio)
         return Completion(token_ids=[], text="", logprobs=[], finish_reason="length", cached_tokens=0,
-                          version=self._version)
+                          version=self._version, prompt_tokens=0)
 
     def _sampling_params(self, request: SampleRequest, child: int, max_tokens: int):
         from vllm import SamplingParams

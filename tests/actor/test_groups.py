@@ -184,6 +184,20 @@ def test_an_equal_text_stored_by_another_version_is_not_the_groups_write():
     assert (group.buffer_event, group.buffer_written) == ("none", False) and buffer.get("x").version == 4
 
 
+def test_a_non_finite_confidence_ranks_last_and_leaves_the_others_in_order():
+    """A NaN key left `sorted`'s whole order arbitrary: with one NaN log-prob in a rollout, the group
+    kept the lowest-confidence rollouts and dropped the highest (found by review)."""
+    from actor.groups import GroupMember, compose
+
+    def m(text, confidence, reward=0.1):
+        return GroupMember((1,), text, reward, (confidence,), "roll", 0, 0)
+
+    star = m("star", -2.0, reward=2.0)
+    eligible = [m("a", -0.9), m("b", float("nan")), m("c", -0.1), m("d", -0.2)]
+    assert [x.text for x in compose([star], eligible, 3)] == ["star", "c", "d"]
+    assert [x.text for x in compose([star], eligible, 5)] == ["star", "c", "d", "a", "b"]
+
+
 def test_rollout_supersedes_cache_superseded_removed_all_from_rollouts():
     roll = [t(61, -0.1), t(80, -0.5), t(63, -0.2), t(63, -0.2), t(64, -0.3)]  # last one: the top-up
     engine = ScriptedEngine({P: roll}, version=5)

@@ -103,6 +103,24 @@ def test_sequence_prior_survives_very_long_units():
     assert t.priors(t.root) == pytest.approx([0.0, 1.0], abs=1e-12)  # e^-2002 vs e^-3: no 0/0
 
 
+@pytest.mark.parametrize("bad, expected", [
+    (math.nan, [0.0, 1.0]), (math.inf, [0.0, 1.0]),  # a non-finite edge has prior 0 ...
+])
+def test_a_non_finite_log_prob_gives_its_edge_prior_0_not_its_siblings_nan(bad, expected):
+    """A NaN (or +inf) log-prob from the engine made every sibling's prior NaN, so no edge won the PUCT
+    argmax and `select` reported an exhausted tree: the sample's search ended with K unspent (found
+    by review). Such an edge now counts as -inf; with no finite edge the prior is uniform."""
+    t = tree()
+    expand_root(t, [comp(A, terminal(50), lp=[-0.5, bad, -0.5, -0.5] + [-1.0] * 7),
+                    comp(B, terminal(52), lp=-0.3)], [0.5, 0.5])
+    assert t.priors(t.root) == expected
+    assert t.select() is not None and not t.is_exhausted(t.root)  # the search goes on
+    both = tree()
+    expand_root(both, [comp(A, terminal(50), lp=[math.nan] + [-1.0] * 10),
+                       comp(B, terminal(52), lp=[-math.inf] + [-1.0] * 9)], [0.5, 0.5])
+    assert both.priors(both.root) == [0.5, 0.5] and both.select() is not None  # ... and none finite: uniform
+
+
 @pytest.mark.parametrize("b_logprob, expected", [(-0.5, "B"), (-3.0, "A")])
 def test_puct_choice_by_hand(b_logprob, expected):
     t = tree()

@@ -342,6 +342,7 @@ def test_every_sequence_leaves_room_to_be_prompted_and_scored_again(base_engine,
     assert len(again) + len(out[0][0].token_ids) <= limit - 1
     assert len(out[1][0].token_ids) >= 1 and out[1][0].finish_reason in ("stop", "length")
     assert all(c.token_ids == [] and c.finish_reason == "length" and c.text == "" for c in out[2])
+    assert [c.prompt_tokens for c in out[2]] == [0, 0]  # the engine ran no prefix for them (found by review)
     if len(again) == limit - 1:
         assert out[0][0].token_ids == [] and out[0][0].finish_reason == "length"
     [scored] = base_engine.score([ScoreRequest(tight, tuple(filled.token_ids))])  # the cached-response path
