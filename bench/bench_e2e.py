@@ -106,10 +106,10 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> None:
-    from qsgrpo.cli import parse_overrides
+    from qsgrpo.cli import parse_overrides_or_exit
 
     args = parse_args(argv)
-    extra = parse_overrides(args.set)
+    extra = parse_overrides_or_exit(args.set, "bench/bench_e2e.py")
     run = Run("e2e", {**vars(args), "overrides": extra})
     results: dict[str, list[dict]] = {m: [] for m in MODES}
     with tempfile.TemporaryDirectory(prefix="bench-e2e-") as tmp:

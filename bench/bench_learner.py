@@ -232,7 +232,7 @@ def parse_args(argv=None):
 
 
 def job_config(args, out_dir: str, pinned: dict | None = None):
-    from qsgrpo.cli import parse_overrides
+    from qsgrpo.cli import parse_overrides_or_exit
     from qsgrpo.config import load_config
 
     overrides = {"policy.preset": args.preset, "iterations": args.iterations, "mode": args.mode,
@@ -240,7 +240,7 @@ def job_config(args, out_dir: str, pinned: dict | None = None):
                  **(pinned_overrides(pinned) if pinned else {})}
     if args.cache_dir:
         overrides["policy.cache_dir"] = args.cache_dir
-    overrides.update(parse_overrides(args.set))
+    overrides.update(parse_overrides_or_exit(args.set, "bench/bench_learner.py"))
     return load_config(overrides=overrides)
 
 

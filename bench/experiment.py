@@ -214,14 +214,14 @@ def parse_args(argv=None):
 
 
 def base_overrides(args) -> dict:
-    from qsgrpo.cli import parse_overrides
+    from qsgrpo.cli import parse_overrides_or_exit
 
     base = {"policy.preset": args.preset, "iterations": args.iterations, "evaluate": False,
             "data.samples_per_iteration": args.samples_per_iteration, "data.max_hard_samples": args.max_hard,
             "checkpoint_every": args.eval_every or args.iterations}
     if args.cache_dir:
         base["policy.cache_dir"] = args.cache_dir
-    base.update(parse_overrides(args.set))
+    base.update(parse_overrides_or_exit(args.set, "bench/experiment.py"))
     return base
 
 

@@ -33,14 +33,36 @@ def parse_overrides(pairs: list[str]) -> dict:
         # null still unsets, a YAML-quoted value is unquoted, and an empty one is the empty text, which
         # a path field refuses (found by review: `policy.model_path=$MODEL` with MODEL unset unset the
         # field, and the job quietly built the toy policy instead)
-        if _text_field(key) and not _yaml_quoted(value) and value.strip() not in ("null", "Null", "NULL", "~"):
-            out[key] = value
+        if _text_field(key) and not _yaml_quoted(value):
+            out[key] = _text_value(value)
             continue
         try:
             out[key] = parse_yaml(value)  # numbers, booleans and null parse as such (qsgrpo.config.ConfigLoader)
         except yaml.YAMLError as err:
             raise ValueError(f"--set {key}: {value!r} is not a value ({getattr(err, 'problem', None) or err})") from None
     return out
+
+
+def _text_value(value: str) -> str | None:
+    """An unquoted `--set` value for a text field: None where YAML reads null (`null`, `~`, `!!null`,
+    a comment alone), "" where it is blank, else the text as written."""
+    from qsgrpo.config import parse_yaml
+
+    if not value.strip():
+        return ""
+    try:
+        return None if parse_yaml(value) is None else value
+    except yaml.YAMLError:  # text YAML cannot read plainly (`@runs`, `a: b: c`): text
+        return value
+
+
+def parse_overrides_or_exit(pairs: list[str], prog: str) -> dict:
+    """`parse_overrides` for a command line of its own (the benches): a bad pair is one error line, exit 2."""
+    try:
+        return parse_overrides(pairs)
+    except ValueError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def _yaml_quoted(value: str) -> bool:

@@ -386,6 +386,7 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     # a path is the same path however spelled (`runs/x/`, `./runs/x`, absolute): found by review, a
     # trailing slash from tab completion refused the resume
     old, new = (_flat(_same_paths(c.model_dump(mode="json"))) for c in (before, job))
+    shown_old, shown_new = (_flat(c.model_dump(mode="json")) for c in (before, job))  # as the runs wrote them
     changed = sorted(k for k in old.keys() | new.keys()
                      if old.get(k) != new.get(k) and not any(k == a or (a.endswith(".") and k.startswith(a))
                                                              for a in RESUMABLE_CHANGES))
@@ -400,7 +401,7 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
                     now, was)
     if changed:
         raise ConfigRefused("cannot resume with a changed config: " + ", ".join(
-            f"{k} was {old.get(k)!r}, now {new.get(k)!r}" for k in changed) + f" ({saved_config}; a resume may "
+            f"{k} was {shown_old.get(k)!r}, now {shown_new.get(k)!r}" for k in changed) + f" ({saved_config}; a resume may "
             "raise iterations, not lower them; start a new run in another out_dir to change the rest)")
 
 
@@ -490,6 +491,8 @@ def release_backend(job: JobConfig, placement=None, timeout_s: float = 30.0) -> 
         return
     import ray
 
+    if not ray.is_initialized():  # this process made no actors; ray.get_actor would start a local Ray
+        return
     from services.ray_backend import buffer_options, rollout_options
     from services.ray_learner import learner_options
 

@@ -155,6 +155,16 @@ def test_render_replaces_only_the_marked_block():
         render_into("no markers", payload)
 
 
+def test_render_reads_a_pipe(tmp_path):
+    """`--eval /dev/stdin` is a file to read, not a directory (a review of the input checks)."""
+    payload = {"run": {"model": "m", "split": "s", "benchmark": "navsim"},
+               "metrics": summarize([{"valid": False, "reward": 0.0}])}
+    done = subprocess.run([sys.executable, "-m", "policy", "render", "--eval", "/dev/stdin"], input=json.dumps(payload),
+                          capture_output=True, text=True, timeout=120,
+                          env={"PYTHONPATH": str(Path(__file__).resolve().parents[2]), "PATH": "/usr/bin:/bin"})
+    assert done.returncode == 0 and "|" in done.stdout, done.stderr
+
+
 @pytest.mark.parametrize("args, expected", [
     (["render", "--eval", "nothere.json"], "argument --eval: nothere.json is not an existing file"),
     (["render", "--eval", "list.json"], "not a JSON file written by `evaluate`"),

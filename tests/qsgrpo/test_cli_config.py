@@ -120,6 +120,28 @@ def test_malformed_and_empty_overrides_are_refused_naming_the_field(tmp_path, se
     assert done.returncode == 2 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr
 
 
+@pytest.mark.parametrize("value, expected", [
+    (" ", None), ("null # unset", "null"), ("!!null", "null"), ("#c", "null"), ("~", "null"),
+])
+def test_a_text_fields_null_unsets_it_and_a_blank_one_is_refused(tmp_path, value, expected):
+    """Every YAML spelling of null still unsets a text field; a blank one is empty text, which a path
+    refuses (found by a review of the change that keeps text as written: `out_dir= ` made a
+    directory named " ")."""
+    done = qsgrpo_config("--set", f"data.hard_split={value}", "--set", "out_dir=runs/x", cwd=tmp_path)
+    if expected is None:
+        assert done.returncode == 2 and "config error at data.hard_split: String should have at least 1" \
+            in done.stderr, done.stderr
+    else:
+        assert done.returncode == 0 and f'"hard_split": {expected}' in done.stdout, done.stderr
+
+
+def test_a_benchs_bad_override_is_one_error_line(tmp_path):
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_e2e.py"), "--set", "foo"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert done.returncode == 2 and "bench/bench_e2e.py: error: --set expects key=value, got 'foo'" in done.stderr
+    assert "Traceback" not in done.stderr, done.stderr[-2000:]
+
+
 def test_a_text_field_takes_any_text_as_written(tmp_path):
     """Text YAML cannot read plainly (`@`, `%`, a backquote, `!`, two `: `) was refused as "not a value"."""
     values = ["@runs/x", "%runs", "`x`", "!x", "runs/a: b: c"]

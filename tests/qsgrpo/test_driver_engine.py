@@ -97,7 +97,7 @@ def test_a_fresh_start_drops_the_previous_runs_selection(tmp_path, monkeypatch):
     prepare = run.prepare_job
     monkeypatch.setattr(run, "prepare_job", lambda job, progress=False, run_dir=None: (
         seen.append((run_dir / run.HARD_TRAIN).exists()), prepare(job, progress, run_dir))[1])
-    base = {"out_dir": str(tmp_path / "run"), "evaluate": False, "buffer.backend": "memory"}
+    base = {"out_dir": str(tmp_path / "run"), "evaluate": False, "buffer.backend": "memory", "ray.backend": "local"}
     run.run_training(job(**base))
     (tmp_path / "run" / run.HARD_TRAIN).write_text("")
     run.run_training(job(**base), resume=True)
