@@ -202,29 +202,29 @@ end
 if build ~= '' and redis.call('EXISTS', KEYS[6]) == 0 then
   for _, dir in ipairs(redis.call('HKEYS', KEYS[5])) do redis.call('ZADD', KEYS[6], 0, dir) end
 end
-if build ~= '' then
-  local path = build
+-- the first claim (not this job's) at `path` or a directory above it, as {owner, directory, kind}:
+-- an out_dir's is `out_kind`, a build's (but at `skip`) `build_kind`
+local function claim_above(path, out_kind, build_kind, skip)
   while path ~= '' do
     local owner = redis.call('HGET', KEYS[3], path)
-    if owner and owner ~= id then return {owner, path, 'build_meets_out_dir'} end
-    local other = path ~= build and builder_at(path)
-    if other then return {other, path, 'build_in_build'} end
+    if owner and owner ~= id then return {owner, path, out_kind} end
+    local builder = path ~= skip and builder_at(path)
+    if builder and builder ~= id then return {builder, path, build_kind} end
     path = parent(path)
   end
+  return nil
+end
+if build ~= '' then
+  local above = claim_above(build, 'build_meets_out_dir', 'build_in_build', build)
+  if above then return above end
   local inner = held_inside(KEYS[3], KEYS[4], build) or held_beside(KEYS[3], KEYS[4], build)
   if inner then return {inner[1], inner[2], 'build_meets_out_dir'} end
   inner = held_inside(KEYS[5], KEYS[6], build) or held_beside(KEYS[5], KEYS[6], build)
   if inner then return {inner[1], inner[2], 'build_in_build'} end
 end
 if new ~= '' then
-  local path = new
-  while path ~= '' do
-    local owner = redis.call('HGET', KEYS[3], path)
-    if owner and owner ~= id then return {owner, path, 'out_dir'} end
-    local builder = builder_at(path)
-    if builder and builder ~= id then return {builder, path, 'in_build'} end
-    path = parent(path)
-  end
+  local above = claim_above(new, 'out_dir', 'in_build', nil)
+  if above then return above end
   local inner = held_inside(KEYS[3], KEYS[4], new)
   if inner then return {inner[1], inner[2], 'out_dir'} end
   inner = held_inside(KEYS[5], KEYS[6], new)
