@@ -174,10 +174,17 @@ def test_render_reads_a_pipe(tmp_path):
     (["select-hard", "--model", "nodir", "--split", "list.json", "--benchmark", "navsim", "--out", "h.jsonl"],
      "argument --model: nodir is not an existing directory"),
 ])
-def test_a_bad_input_file_is_one_error_line_and_exit_2(tmp_path, args, expected):
-    """Found by review: each of these was a traceback (FileNotFoundError, TypeError)."""
+def test_a_bad_input_file_is_one_error_line_and_exit_2(tmp_path, monkeypatch, capsys, args, expected):
+    """Found by review: each of these was a traceback (FileNotFoundError, TypeError). In this process
+    (`policy.__main__.main`, argparse's errors are SystemExit(2)); `test_render_reads_a_pipe` runs
+    the command itself."""
+    from policy.__main__ import main
+
     (tmp_path / "list.json").write_text("[]")
     (tmp_path / "bad.json").write_text("{")
-    done = subprocess.run([sys.executable, "-m", "policy", *args], capture_output=True, text=True, timeout=120,
-                          cwd=tmp_path, env={"PYTHONPATH": str(Path(__file__).resolve().parents[2]), "PATH": "/usr/bin:/bin"})
-    assert done.returncode == 2 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(args)
+    except SystemExit as exit_:
+        code = exit_.code
+    assert code == 2 and expected in capsys.readouterr().err

@@ -161,8 +161,30 @@ def test_yaml_a_config_cannot_hold_is_named_with_its_line(tmp_path, yaml_text, e
 
 
 def _train(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "qsgrpo.cli", "train", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=300, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    """`qsgrpo train` in this process (each case is refused before anything is built: a process of its
+    own would only add its imports), as a CompletedProcess of its exit code and stderr."""
+    import contextlib
+    import io
+    import os
+
+    from qsgrpo.cli import main
+
+    err, here = io.StringIO(), os.getcwd()
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stderr(err):
+            main(["train", *args])
+        code = 0
+    except SystemExit as exit_:
+        code = exit_.code
+    except Exception:  # a traceback, which the tests refuse
+        import traceback
+
+        err.write("Traceback (in process)\n" + traceback.format_exc())
+        code = 1
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess(["qsgrpo", "train", *args], code, "", err.getvalue())
 
 
 def test_a_run_directory_that_cannot_be_one_is_refused_before_any_work(tmp_path):
