@@ -196,11 +196,10 @@ elseif redis.call('EXISTS', KEYS[7]) == 0 then
   end
   redis.call('SET', KEYS[7], '1')
 end
-if (new ~= '' or build ~= '') and redis.call('EXISTS', KEYS[4]) == 0 then
-  for _, dir in ipairs(redis.call('HKEYS', KEYS[3])) do redis.call('ZADD', KEYS[4], 0, dir) end
-end
-if build ~= '' and redis.call('EXISTS', KEYS[6]) == 0 then
-  for _, dir in ipairs(redis.call('HKEYS', KEYS[5])) do redis.call('ZADD', KEYS[6], 0, dir) end
+for _, keys in ipairs({{KEYS[3], KEYS[4]}, {KEYS[5], KEYS[6]}}) do
+  if (new ~= '' or build ~= '') and redis.call('EXISTS', keys[2]) == 0 then
+    for _, dir in ipairs(redis.call('HKEYS', keys[1])) do redis.call('ZADD', keys[2], 0, dir) end
+  end
 end
 -- the first claim (not this job's) at `path` or a directory above it, as {owner, directory, kind}:
 -- an out_dir's is `out_kind`, a build's (but at `skip`) `build_kind`

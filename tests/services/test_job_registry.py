@@ -252,6 +252,8 @@ def test_jobs_registered_before_build_claims_get_theirs_from_their_configs(regis
     assert (taken.kind, taken.owner, taken.claimed) == ("in_build", "oooooooooooo", "/data/old/tiny")
     registry.create({}, "new", 1, "qqqqqqqqqqqq", out_dir="/data/own/tiny")
     assert client.hgetall(f"{prefix}:builds") == {b"/data/old/tiny": b"oooooooooooo"}
+    client.delete(f"{prefix}:builds:index")  # lost: rebuilt by the next create, one without a build too
+    assert _refused(registry, "rrrrrrrrrrrr", out_dir="/data/old").kind == "holds_build"
 
 
 def test_a_claim_freed_with_hdel_no_longer_blocks_and_a_lost_index_is_rebuilt(registry, redis_server):
