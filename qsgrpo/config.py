@@ -80,6 +80,13 @@ def toy_manifest(directory: Path) -> bool:
     return isinstance(manifest, dict) and "config_hash" in manifest
 
 
+def file_in_the_way(path: Path) -> Path | None:
+    """The nearest of `path` and its parents that exists, where it is not a directory (so `path`
+    cannot be, or be made, a directory or a file in one), else None."""
+    nearest = next((p for p in (path, *path.parents) if p.exists()), None)
+    return nearest if nearest is not None and not nearest.is_dir() else None
+
+
 def is_toy_build(directory: Path) -> bool:
     """Whether `directory` is a toy policy build (`policy.build`): a folder of `TOY_BUILD_ENTRIES`
     only, with a toy manifest."""

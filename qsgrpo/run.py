@@ -25,7 +25,7 @@ from driving.datasets import load_jsonl, write_jsonl
 from driving.schema import Sample
 from qsgrpo import jsondata
 from qsgrpo.checkpoint import write_atomic
-from qsgrpo.config import PATH_FIELDS, ConfigRefused, JobConfig, check_redis_url
+from qsgrpo.config import PATH_FIELDS, ConfigRefused, JobConfig, check_redis_url, file_in_the_way
 from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine
 from qsgrpo.loop import resume_step, train
 
@@ -432,7 +432,7 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
     started = time.time()
     out = Path(job.out_dir)
     refuse_unusable_buffer_url(job)  # before the run's files are touched
-    if (blocked := next((p for p in (out, *out.parents) if p.exists()), None)) is not None and not blocked.is_dir():
+    if (blocked := file_in_the_way(out)) is not None:
         raise ConfigRefused(f"out_dir: {blocked} is a file, so {out} cannot be the run's directory")
     if resume:
         refuse_changed_resume(job, out / "config.json")

@@ -53,7 +53,7 @@ import re
 from pathlib import Path
 from typing import Any, Iterator
 
-from qsgrpo.config import PATH_FIELDS, BufferConfig, JobConfig, is_toy_build
+from qsgrpo.config import PATH_FIELDS, BufferConfig, JobConfig, file_in_the_way, is_toy_build
 from services.registry import OutDirTaken
 
 
@@ -113,12 +113,15 @@ def holding_run(root: Path, out_dir: Path) -> Path | None:
     checkpoints = out_dir / "checkpoints"
     if checkpoints.is_dir() and any(checkpoints.iterdir()):
         return checkpoints
-    for directory in (out_dir, *out_dir.parents):
+    return next((d for d in _below_root(root, out_dir) if (d / "config.json").is_file()), None)
+
+
+def _below_root(root: Path, path: Path) -> Iterator[Path]:
+    """`path` and its parents, as long as they lie strictly inside `root`."""
+    for directory in (path, *path.parents):
         if directory == root or not directory.is_relative_to(root):
-            return None
-        if (directory / "config.json").is_file():
-            return directory
-    return None
+            return
+        yield directory
 
 
 def out_dir_taken(value: str, taken: OutDirTaken, cache_dir: str | None = None) -> dict[str, Any]:
@@ -142,12 +145,8 @@ def in_a_build(root: Path, out_dir: Path, build_dir: Path | None) -> Path | None
     policy/build.py) that `out_dir` (resolved) is or lies inside, or None: the job's own
     (`build_dir`, which its start may build or rebuild) or one already built below `root` (a build
     replaces that directory whole, and a run's files in it make it no build to every job on it)."""
-    for directory in (out_dir, *out_dir.parents):
-        if directory == root or not directory.is_relative_to(root):
-            return None
-        if any(d == build_dir or is_toy_build(d) for d in _builds_at(directory)):
-            return directory
-    return None
+    return next((d for d in _below_root(root, out_dir)
+                 if any(b == build_dir or is_toy_build(b) for b in _builds_at(d))), None)
 
 
 def _builds_at(directory: Path) -> list[Path]:
@@ -170,11 +169,9 @@ def build_problem(root: Path, out_dir: Path, build_dir: Path) -> str | None:
     for temporary in build_dir.parent.glob(f"{glob.escape(build_dir.name)}.building-*"):
         if (temporary / "config.json").exists() or (temporary / "checkpoints").exists():  # a run, not a build's
             return f"{temporary}, where the toy policy build {build_dir} builds, holds a run"
-    for directory in build_dir.parents:
-        if directory == root or not directory.is_relative_to(root):
-            return None
-        if is_toy_build(directory):
-            return f"the toy policy build directory {build_dir} lies inside the toy policy build {directory}"
+    outer = next((d for d in _below_root(root, build_dir.parent) if is_toy_build(d)), None)
+    if outer is not None:
+        return f"the toy policy build directory {build_dir} lies inside the toy policy build {outer}"
     return None
 
 
@@ -194,8 +191,7 @@ def wrong_kind(loc: tuple[str, ...], path: Path) -> tuple[str, str] | None:
     """(error type, message) when a path that exists already is not what its field needs (the
     driver would fail on it), else None. A path not there yet is left for the driver to report."""
     if not path.exists():
-        above = next((p for p in path.parents if p.exists()), None)
-        if above is not None and not above.is_dir():  # it can never be made
+        if (above := file_in_the_way(path)) is not None:  # it can never be made
             return f"{loc[-1]}_under_a_file", f"{above} is a file, so {path} cannot be made"
         return None
     if loc in (("out_dir",), ("policy", "cache_dir")) and not path.is_dir():
