@@ -37,6 +37,7 @@ import signal
 import sys
 import time
 import traceback
+import uuid
 from contextlib import contextmanager
 from typing import Any, Callable, Iterator, TypeVar
 
@@ -238,18 +239,19 @@ def _train_and_record(registry: JobRegistry, job_id: str, train: TrainFn, config
             summary = train(config, resume=resume, **callbacks)
     except BaseException as exc:  # noqa: BLE001 - every way out is recorded, SystemExit included
         log.error("job %s failed:\n%s", job_id, traceback.format_exc())
-        error = error_text(exc)
-        ended = persist("the end", lambda: registry.end_unsuccessful(job_id, ["running"], error, where=where,
+        error, op = error_text(exc), uuid.uuid4().hex  # one op for persist's tries: a lost reply's write is ours
+        ended = persist("the end", lambda: registry.end_unsuccessful(job_id, ["running"], error, where=where, op=op,
                                                                      finished_at=time.time()))
-        if ended is None:  # or a write that landed before a lost reply, which persist then tried again
+        if ended is None:
             now = persist("the job", lambda: registry.get(job_id))
             log.warning("job %s is %s (submission %s); this driver (%s) recorded no failure over it", job_id,
                         now.state, now.submission_id, where)
         return 0 if ended == "cancelled" else 1
     summary = jsonable(dict(summary or {}))
     state = "cancelled" if summary.get("state") == "cancelled" else "succeeded"
-    if not persist("the result", lambda: registry.transition(job_id, ["running"], state, where=where, summary=summary,
-                                                             finished_at=time.time())):
+    op = uuid.uuid4().hex
+    if not persist("the result", lambda: registry.transition(job_id, ["running"], state, where=where, op=op,
+                                                             summary=summary, finished_at=time.time())):
         log.warning("job %s is no longer this driver's (%s); its result is not recorded", job_id, where)
     return 0
 
@@ -273,8 +275,8 @@ def main(argv: list[str] | None = None, settings: Settings | None = None) -> int
         # the service failed it with no more than the driver's exit code.
         log.error("job %s could not start:\n%s", record.id, traceback.format_exc())
         where = {"submission_id": args.submission_id} if args.submission_id is not None else None
-        error = error_text(exc)
-        persist("the failure", lambda: registry.end_unsuccessful(record.id, ["queued"], error, where=where,
+        error, op = error_text(exc), uuid.uuid4().hex
+        persist("the failure", lambda: registry.end_unsuccessful(record.id, ["queued"], error, where=where, op=op,
                                                                  finished_at=time.time()))
         return 1
     return run_job(registry, args.job_id, train, resume=args.resume, redis_url=settings.redis_url,

@@ -378,13 +378,15 @@ class JobRegistry:
         return records
 
     def transition(self, job_id: str, from_states: Iterable[str], to_state: JobState, *,
-                   where: dict[str, Any] | None = None, **fields: Any) -> bool:
+                   where: dict[str, Any] | None = None, op: str | None = None, **fields: Any) -> bool:
         """Set `state = to_state` (and `fields`) iff the job is in `from_states` and each field named
-        in `where` holds its value; False otherwise."""
+        in `where` holds its value; False otherwise. `op` names the write (a fresh id if not given):
+        the same `op` again, after a reply lost with the write applied, is True, not a conflict with
+        its own write; a caller that retries a transition itself passes one `op` to every try."""
         allowed = [json.dumps(s) for s in from_states]
         conditions = _encode(where or {})
         changes = _encode({"state": to_state, "updated_at": time.time(), **fields})
-        args = [uuid.uuid4().hex, len(allowed), *allowed, len(conditions)]
+        args = [op or uuid.uuid4().hex, len(allowed), *allowed, len(conditions)]
         for name, value in [*conditions.items(), *changes.items()]:
             args += [name, value]
         result = self._call(lambda: self._transition_script(keys=[self._job_key(job_id)], args=args))
@@ -393,17 +395,20 @@ class JobRegistry:
         return result == 1
 
     def end_unsuccessful(self, job_id: str, from_states: Iterable[str], error: str, *,
-                         where: dict[str, Any] | None = None, **fields: Any) -> JobState | None:
+                         where: dict[str, Any] | None = None, op: str | None = None,
+                         **fields: Any) -> JobState | None:
         """End the job `cancelled` if its cancel flag stands, else `failed` with `error`, iff it is in
         `from_states` and holds `where`; the state set, or None if neither applied. The flag is read in
         the same step as each write, never before it: a cancel that lands between a read and the write
         would otherwise end the job `failed`. The flag only rises while a job is active, so the third
-        try covers a cancel that lands between the first two."""
-        for flagged in (True, False, True):
+        try covers a cancel that lands between the first two. `op` as for `transition`: a call retried
+        with the same `op` after a lost reply returns the state its first call set."""
+        op = op or uuid.uuid4().hex
+        for n, flagged in enumerate((True, False, True)):
             to_state: JobState = "cancelled" if flagged else "failed"
             extra = {} if flagged else {"error": error}
             if self.transition(job_id, from_states, to_state, where={**(where or {}), "cancel_requested": flagged},
-                               **extra, **fields):
+                               op=f"{op}:{n}", **extra, **fields):
                 return to_state
         return None
 

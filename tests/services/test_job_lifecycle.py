@@ -645,3 +645,45 @@ def test_a_launch_that_fails_as_a_cancel_lands_ends_the_job_cancelled(service, m
         _submit(service, "race-launch")
     [job] = service.registry.list()
     assert (job.state, job.cancel_requested, job.error) == ("cancelled", True, None)
+
+
+@pytest.mark.parametrize("ending, code", [("cancelled", 0), ("failed", 1), ("succeeded", 0)])
+def test_a_driver_whose_end_write_landed_but_whose_reply_was_lost_knows_its_own_write(
+        service, redis_server, monkeypatch, caplog, ending, code):
+    """`persist` tried a lost-reply end write again as a new write, which then found the job ended, by
+    the first: the driver logged that it had recorded nothing and exited 1 for a job it had ended
+    `cancelled` (found by review, session 31). The tries now share one op id, which the registry's
+    script knows for its own."""
+    import logging
+
+    import redis
+
+    from services.driver import run_job
+
+    job = _submit(service, f"lost-{ending}")
+    method = "transition" if ending == "succeeded" else "end_unsuccessful"
+    real, calls = getattr(JobRegistry, method), []
+
+    def reply_lost(self, job_id, from_states, *args, **kwargs):
+        result = real(self, job_id, from_states, *args, **kwargs)
+        if from_states == ["running"]:  # the end write, not the start
+            calls.append(result)
+            if len(calls) == 1:
+                raise redis.exceptions.ConnectionError("connection reset (reply lost)")
+        return result
+
+    monkeypatch.setattr(JobRegistry, method, reply_lost)
+
+    def train(config, *, resume, on_iteration, should_stop):
+        if ending == "cancelled":
+            service.registry.request_cancel(job.id)
+        if ending != "succeeded":
+            raise RuntimeError("stopped")
+        return {"state": "succeeded"}
+
+    with caplog.at_level(logging.WARNING, logger="services.driver"):
+        assert run_job(service.registry, job.id, train, resume=False, redis_url=redis_server,
+                       submission_id=job.submission_id) == code
+    assert len(calls) == 2 and calls[1] == calls[0] and calls[0] in (ending, True)  # the retry saw its own write
+    assert not [r for r in caplog.records if "recorded no failure" in r.message or "not recorded" in r.message]
+    assert service.registry.get(job.id).state == ending
