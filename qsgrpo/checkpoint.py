@@ -19,6 +19,7 @@ buffer, which `save_pretrained` clones one by one on their device, the GPU an en
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -51,10 +52,15 @@ def write_atomic(path: str | Path, text: str) -> None:
 
 
 def fsync_dir(directory: Path) -> None:
-    """Flush `directory`'s entries (a rename or a new file in it) to disk."""
+    """Flush `directory`'s entries (a rename or a new file in it) to disk. A filesystem that cannot
+    flush a directory (EINVAL or ENOTSUP: some network and FUSE filesystems) leaves that to itself,
+    as git and SQLite do: raising there would fail a write whose rename has already landed."""
     fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
     try:
         os.fsync(fd)
+    except OSError as exc:
+        if exc.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+            raise
     finally:
         os.close(fd)
 

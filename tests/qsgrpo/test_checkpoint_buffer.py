@@ -3,6 +3,7 @@
 tests/e2e/test_train_loop.py::test_a_resumed_memory_buffer_job_redoes_the_uninterrupted_run."""
 from __future__ import annotations
 
+import errno
 import logging
 from pathlib import Path
 
@@ -311,6 +312,33 @@ def test_a_checkpoint_is_on_disk_before_latest_names_it(job, monkeypatch):
     latest = events.index(("replace", str(root / "latest")))
     assert ("fsync", str(root)) in events[moved:latest]  # the rename, before latest names it
     assert events[-1] == ("fsync", str(root))  # and latest's own rename
+
+
+@pytest.mark.parametrize("refusal, raises", [(errno.EINVAL, False), (errno.EOPNOTSUPP, False), (errno.EIO, True)])
+def test_a_filesystem_that_cannot_flush_a_directory_still_gets_its_checkpoint(job, monkeypatch, refusal, raises):
+    """Some network and FUSE filesystems refuse fsync on a directory (EINVAL, ENOTSUP): the write
+    raised after its rename had landed, so every checkpoint failed its job there (noted in session
+    31). Such a refusal is now left to the filesystem; a real I/O error (EIO) still raises."""
+    import os as os_module
+    import stat
+
+    import qsgrpo.checkpoint as checkpoint
+
+    fsync = os_module.fsync
+
+    def refusing_directories(fd):
+        if stat.S_ISDIR(os_module.fstat(fd).st_mode):
+            raise OSError(refusal, os_module.strerror(refusal))
+        fsync(fd)
+
+    monkeypatch.setattr(checkpoint.os, "fsync", refusing_directories)
+    if raises:
+        with pytest.raises(OSError) as refused:
+            save_checkpoint(job.out_dir, 5, make_learner(), StubTokenizer())
+        assert refused.value.errno == errno.EIO
+        return
+    final = save_checkpoint(job.out_dir, 5, make_learner(), StubTokenizer(), buffer_entries=[entry("a", 1.5)])
+    assert latest_checkpoint(job.out_dir) == final and load_buffer_entries(final)[0].sample_id == "a"
 
 
 def test_a_checkpoint_saves_the_policy_without_a_copy_on_its_device(job, monkeypatch):
