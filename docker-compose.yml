@@ -103,7 +103,9 @@ services:
         reservations:
           devices:
             - driver: nvidia
-              count: ${RAY_WORKER_GPUS:-1}
+              # `all`, not ${RAY_WORKER_GPUS}: Compose v2 before 2.29 refuses an interpolated count
+              # (docker/compose#11097). Ray uses the first RAY_WORKER_GPUS of them (--num-gpus).
+              count: all
               capabilities: [gpu]
     healthcheck:
       test: ["CMD", "python", "deploy/healthcheck.py", "raylet"]

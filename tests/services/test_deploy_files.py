@@ -34,6 +34,16 @@ def test_every_service_is_gated_on_healthy_dependencies(compose):
     assert set(services["ray-worker"]["depends_on"]) == {"ray-head"}
 
 
+def test_the_gpu_workers_device_count_is_one_every_compose_v2_reads(compose):
+    """`count: ${RAY_WORKER_GPUS:-1}` interpolates to a string, which Compose v2 before 2.29 refuses
+    ("invalid string value for 'count'", docker/compose#11097): the GPU profile did not start there.
+    The reservation takes the host's GPUs and Ray's --num-gpus how many of them the worker offers."""
+    worker = compose["services"]["ray-gpu-worker"]
+    [device] = worker["deploy"]["resources"]["reservations"]["devices"]
+    assert device["count"] == "all" or isinstance(device["count"], int)
+    assert "--num-gpus ${RAY_WORKER_GPUS:-1}" in worker["command"]
+
+
 def test_the_kuberay_api_is_live_on_livez_and_ready_on_healthz():
     from services.app import create_app
     from services.routes import OPEN_PATHS
