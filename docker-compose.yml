@@ -91,9 +91,13 @@ services:
     build:
       context: .
       dockerfile: deploy/Dockerfile.gpu
-    command: ray start --address ray-head:6380 --block --num-gpus ${RAY_WORKER_GPUS:-1} --disable-usage-stats
+    # The container gets the host's GPUs (count: all, below); the node offers the first RAY_WORKER_GPUS
+    # and its processes see only those: Ray sets no CUDA_VISIBLE_DEVICES for an actor that asks for no
+    # GPU, and checks --num-gpus only against a CUDA_VISIBLE_DEVICES it is given.
+    command: ["sh", "-c", "export CUDA_VISIBLE_DEVICES=$$(seq -s, 0 $$((RAY_WORKER_GPUS - 1))) && exec ray start --address ray-head:6380 --block --num-gpus \"$$RAY_WORKER_GPUS\" --disable-usage-stats"]
     environment:
       <<: *ray-env
+      RAY_WORKER_GPUS: ${RAY_WORKER_GPUS:-1}
     volumes:
       - data:/data
       - checkpoints:/data/jobs
@@ -104,7 +108,7 @@ services:
           devices:
             - driver: nvidia
               # `all`, not ${RAY_WORKER_GPUS}: Compose v2 before 2.29 refuses an interpolated count
-              # (docker/compose#11097). Ray uses the first RAY_WORKER_GPUS of them (--num-gpus).
+              # (docker/compose#11097). The command above limits the worker to RAY_WORKER_GPUS of them.
               count: all
               capabilities: [gpu]
     healthcheck:

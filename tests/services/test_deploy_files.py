@@ -34,14 +34,28 @@ def test_every_service_is_gated_on_healthy_dependencies(compose):
     assert set(services["ray-worker"]["depends_on"]) == {"ray-head"}
 
 
-def test_the_gpu_workers_device_count_is_one_every_compose_v2_reads(compose):
+@pytest.mark.parametrize("gpus, visible", [("1", "0"), ("3", "0,1,2")])
+def test_the_gpu_worker_reserves_what_every_compose_v2_reads_and_offers_and_shows_ray_gpus(
+        compose, tmp_path, gpus, visible):
     """`count: ${RAY_WORKER_GPUS:-1}` interpolates to a string, which Compose v2 before 2.29 refuses
     ("invalid string value for 'count'", docker/compose#11097): the GPU profile did not start there.
-    The reservation takes the host's GPUs and Ray's --num-gpus how many of them the worker offers."""
+    The reservation is now `count: all`, and the worker's command limits the node to the first
+    RAY_WORKER_GPUS: offered (--num-gpus) and visible (CUDA_VISIBLE_DEVICES, which Ray leaves unset
+    for an actor that asks for no GPU; found by review). Run here with a stand-in `ray` that prints
+    what it was given (Compose's `$$` is a literal `$`)."""
     worker = compose["services"]["ray-gpu-worker"]
     [device] = worker["deploy"]["resources"]["reservations"]["devices"]
-    assert device["count"] == "all" or isinstance(device["count"], int)
-    assert "--num-gpus ${RAY_WORKER_GPUS:-1}" in worker["command"]
+    assert device["count"] == "all"
+    assert worker["environment"]["RAY_WORKER_GPUS"] == "${RAY_WORKER_GPUS:-1}"
+    ray = tmp_path / "ray"
+    ray.write_text('#!/bin/sh\necho "CUDA_VISIBLE_DEVICES=$CUDA_VISIBLE_DEVICES $*"\n')
+    ray.chmod(0o755)
+    shell, flag, script = worker["command"]
+    ran = subprocess.run([shell, flag, script.replace("$$", "$")], capture_output=True, text=True, timeout=30,
+                         env={"PATH": f"{tmp_path}:/usr/bin:/bin", "RAY_WORKER_GPUS": gpus})
+    assert ran.returncode == 0, ran.stderr
+    assert ran.stdout.split() == [f"CUDA_VISIBLE_DEVICES={visible}", "start", "--address", "ray-head:6380", "--block",
+                                  "--num-gpus", gpus, "--disable-usage-stats"]
 
 
 def test_the_kuberay_api_is_live_on_livez_and_ready_on_healthz():
