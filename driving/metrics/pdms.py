@@ -185,11 +185,11 @@ def _progress(ego: _Ego, arrays: SceneArrays) -> float:
 
 
 def _ego_progress(progress: float, multiplier: float, reference: float) -> float:
+    """SPEC 2.2: progress times NC x DAC over the larger of it and the reference's; 1 if both are
+    below 5 m, whatever NC x DAC (as NAVSIM; the PDMS is 0 there anyway when NC x DAC is)."""
     own = progress * multiplier
     best = max(own, reference)
-    if best > PROGRESS_THRESHOLD:
-        return own / best
-    return 1.0 if multiplier > 0.0 else 0.0
+    return own / best if best > PROGRESS_THRESHOLD else 1.0
 
 
 def pdm_score(poses, scene: Scene) -> PDMResult:
