@@ -52,10 +52,11 @@ def random_prefixes(count: int, length: int, vocab: int, special: set[int], seed
 
 def throughput(engine, prefixes, n: int, max_tokens: int, repeats: int) -> dict:
     """Median generated tokens/s over `repeats` batched calls (after one warm-up call), each with an
-    empty prefix cache."""
+    empty prefix cache. Unseeded, as a job's rollouts are: until 2026-12-24 each request carried a
+    seed, which takes vLLM's slower per-request generator path (found by review)."""
     from actor.engine import SampleRequest
 
-    requests = [SampleRequest(p, n=n, max_tokens=max_tokens, seed=i) for i, p in enumerate(prefixes)]
+    requests = [SampleRequest(p, n=n, max_tokens=max_tokens) for p in prefixes]  # unseeded, as a job's rollouts
     engine.sample(requests[:1])
     rates, tokens = [], []
     for _ in range(repeats):

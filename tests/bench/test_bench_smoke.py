@@ -137,6 +137,19 @@ def test_every_timed_random_prefix_call_starts_with_an_empty_prefix_cache():
     assert out["tokens_per_call"] == [2 * 2 * 3] * 2 and out["sequences_per_call"] == 4
 
 
+def test_the_random_prefix_rate_is_measured_on_unseeded_requests():
+    """Batched sampling's headline rate seeded every request, vLLM's slower per-request path, though
+    no job's rollout does and the docs said neither side seeds (found by review)."""
+    class Recording(_ColdCacheEngine):
+        def sample(self, requests):
+            self.events.extend(("seed", r.seed) for r in requests)
+            return super().sample(requests)
+
+    engine = Recording()
+    bench_engine.throughput(engine, [(1, 2), (3, 4)], n=2, max_tokens=3, repeats=1)
+    assert [e for e in engine.events if isinstance(e, tuple)] == [("seed", None)] * 3
+
+
 def test_neither_side_of_search_vs_plain_seeds_its_requests(toy_cache):
     """The plain side's requests carried seeds and the search's none: in vLLM only a seeded request
     takes the per-request generator path (slower), so the ratio favoured the search. Neither does
