@@ -271,8 +271,12 @@ def _engine_numbers(r: dict) -> str:
 
 def _learner_numbers(r: dict) -> str:
     st, sb = r["steady_mean"], r["side_by_side"]
-    shares = ", ".join(f"{k} {st[k] / st['iteration']:.0%}" for k in ("rollout", "ref_logprobs",
-                                                                       "forward_backward", "optimizer", "weight_push"))
+
+    def share(k: str) -> str:
+        return f"{k} {st[k] / st['iteration']:.0%}"
+
+    shares = ", ".join(share(k) + (f" ({share('scoring')})" if k == "rollout" and "scoring" in st else "")
+                       for k in ("rollout", "ref_logprobs", "forward_backward", "optimizer", "weight_push"))
     text = f"{st['iteration']:.1f} s/iteration: {shares}; bare fwd+bwd {sb['bare_tokens_per_s']:.0f} tok/s"
     if "bare_prompt_once_s" in sb:  # the learner runs each group's prompt once; so does this bare pass
         text += (f", {sb['bare_prompt_once_tokens_per_s']:.0f} with each prompt once, against which the learner's "

@@ -563,6 +563,18 @@ def test_render_benches_shows_scoring_and_both_push_state_dicts(tmp_path):
     assert machine["cpu"] and f"{cpu_label(machine)} |" in text  # which CPU each row ran on
 
 
+def test_the_learner_row_shows_scoring_within_the_rollout(tmp_path):
+    """Issue 6 asks for scoring as a phase of its own; the bench measured it but the block's row
+    showed only rollout, which holds it (found by review)."""
+    steady = {"iteration": 10.0, "rollout": 7.0, "engine": 5.0, "scoring": 1.5, "ref_logprobs": 0.5,
+              "forward_backward": 2.0, "optimizer": 0.25, "weight_push": 0.25}
+    sbs = {"bare_tokens_per_s": 100.0}
+    write_json(tmp_path / "learner.json", Run("learner", {}).payload({"steady_mean": steady, "side_by_side": sbs}))
+    text = report.render_benches(tmp_path)
+    assert ("10.0 s/iteration: rollout 70% (scoring 15%), ref_logprobs 5%, forward_backward 20%, optimizer 2%, "
+            "weight_push 2%; bare fwd+bwd 100 tok/s") in text
+
+
 def test_scoring_report_and_hard_rule_text():
     payload = Run("scoring", {}).payload({"pdms_per_s": 1000.0, "pdms_runs_per_s": [900.0, 1000.0, 1100.0],
                                           "navsim_reward_per_s": 800.0, "navsim_reward_runs_per_s": [800.0],
