@@ -7,9 +7,13 @@ alternating rounds, medians:
     bare                   next-token cross-entropy + backward over the padded prompt+response rows
                            with the frames (`learner.model.collate_vlm`: every row encodes the frames
                            again), no optimiser: issue 6's baseline for the learner target
+    bare, prompt once      the same cross-entropy + backward with each group's prompt and frames run
+                           once, as the learner runs them (`collate_vlm_group`, `group_logprobs`):
+                           the learner's own overhead, like for like (as bench_learner.py's third
+                           side; added after a review found the target's baseline only padded)
     learner                `Learner.ref_logprobs` then `Learner.update(old=None)` (one AdamW step), as
                            the loop runs them: each group's prompt and frames once
-                           (`collate_vlm_group`, `group_logprobs`)
+                           (`collate_vlm_group`, `group_logprobs`); the update is also timed alone
     learner, padded rows   the same learner running padded rows (`share_prompts` off), as it did
                            before the prompt-once path covered VLMs
 Rates count the trained (response) tokens: the learner's two passes and the bare pass's one see the
@@ -41,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 from bench.common import Run, format_table, machine_line, ratio, set_threads, target, targets_table  # noqa: E402
 
 PAD, START, END, IMAGE, VIDEO = 0, 1, 2, 3, 4  # the synthetic vocabulary's special ids
-SIDES = ("bare", "learner", "learner_padded")
+SIDES = ("bare", "bare_prompt_once", "learner", "learner_padded")
 
 
 def synthetic_vlm(args):
@@ -111,10 +115,25 @@ def bare_forward_backward(model, processor, groups) -> None:
     model.zero_grad(set_to_none=True)
 
 
-def learner_pass(learner, groups) -> None:
-    """What the loop runs on an iteration's groups: reference log-probs, then one update."""
+def bare_prompt_once(model, processor, groups) -> None:
+    """`bare_forward_backward`'s cross-entropy and backward, each group's prompt and frames run once
+    as the learner runs them (`collate_vlm_group`, `group_logprobs`); no step."""
+    from learner.model import collate_vlm_group, group_logprobs
+
+    model.zero_grad(set_to_none=True)
+    for g in groups:
+        values, mask = group_logprobs(model, collate_vlm_group(processor, g.prompt_ids, g.responses, g.images, PAD))
+        (-(values * mask).sum() / mask.sum() / len(groups)).backward()
+    model.zero_grad(set_to_none=True)
+
+
+def learner_pass(learner, groups) -> float:
+    """What the loop runs on an iteration's groups: reference log-probs, then one update; the
+    update's seconds (the rest is the reference pass)."""
     ref = learner.ref_logprobs(groups)
+    started = time.perf_counter()
     learner.update(groups, None, ref)
+    return time.perf_counter() - started
 
 
 def side_by_side(args, model, processor, groups) -> dict:
@@ -126,18 +145,25 @@ def side_by_side(args, model, processor, groups) -> dict:
     for tower in (learner.policy.model.visual, learner.reference.model.visual):
         tower.register_forward_hook(lambda module, inputs, out: patches.append(inputs[0].shape[0]))
 
+    update_s: list[float] = []  # the learner side's update alone, round by round
+
     def run(side: str) -> tuple[float, int]:
         patches.clear()
         started = time.perf_counter()
         if side == "bare":
             bare_forward_backward(learner.policy, processor, groups)
+        elif side == "bare_prompt_once":
+            bare_prompt_once(learner.policy, processor, groups)
         else:
             learner.share_prompts = side == "learner"
-            learner_pass(learner, groups)
+            update = learner_pass(learner, groups)
+            if side == "learner":
+                update_s.append(update)
         return time.perf_counter() - started, sum(patches)
 
     for side in SIDES:  # first calls (allocator, kernels) stay out of the rounds
         run(side)
+    update_s.clear()
     seconds: dict[str, list[float]] = {side: [] for side in SIDES}
     encoded: dict[str, int] = {}
     for round_ in range(args.repeats):
@@ -152,11 +178,14 @@ def side_by_side(args, model, processor, groups) -> dict:
     prompt = collate_vlm_group(processor, g.prompt_ids, g.responses, g.images, PAD).prefix_ids.shape[1]
     return {"seconds": seconds, "median_s": medians, "trained_tokens": trained,
             "tokens_per_s": {side: trained / medians[side] for side in SIDES},
-            "patches_per_group_pass": {side: encoded[side] / len(groups) / (1 if side == "bare" else 2)
+            "patches_per_group_pass": {side: encoded[side] / len(groups) / (1 if side.startswith("bare") else 2)
                                        for side in SIDES},
             "prompt_positions": prompt,  # the first group's prompt, each frame expanded to its tokens
             "learner_over_bare": ratio(medians["bare"], medians["learner"]),
             "learner_padded_over_bare": ratio(medians["bare"], medians["learner_padded"]),
+            "learner_over_bare_prompt_once": ratio(medians["bare_prompt_once"], medians["learner"]),
+            "update_runs_s": update_s, "update_s": statistics.median(update_s),
+            "update_over_bare_prompt_once": ratio(medians["bare_prompt_once"], statistics.median(update_s)),
             "prompt_once_speedup": ratio(medians["learner_padded"], medians["learner"])}
 
 
@@ -205,7 +234,9 @@ def main(argv=None) -> None:
 
 def report(payload: dict) -> str:
     r, c = payload["results"], payload["config"]
-    names = {"bare": "bare forward+backward, padded rows", "learner": "learner ref log-probs + update",
+    names = {"bare": "bare forward+backward, padded rows",
+             "bare_prompt_once": "bare forward+backward, prompt and frames once",
+             "learner": "learner ref log-probs + update",
              "learner_padded": "learner ref log-probs + update, padded rows"}
     rows = [[names[side], r["median_s"][side], r["tokens_per_s"][side], ratio(r["median_s"]["bare"], r["median_s"][side]),
              r["patches_per_group_pass"][side]] for side in SIDES]
@@ -213,7 +244,9 @@ def report(payload: dict) -> str:
     text += (f"\n{c['groups']} groups x {c['g']} responses of {c['response_tokens']} tokens, {c['frames']} frames of "
              f"{c['frame_size']} px per prompt ({r['prompt_positions']} prompt positions); {r['parameters']:,} "
              f"parameters; prompt once / padded rows: "
-             f"{r['prompt_once_speedup']:.2f}x")
+             f"{r['prompt_once_speedup']:.2f}x; like for like, against the bare pass with prompt and frames once: "
+             f"learner {r['learner_over_bare_prompt_once']:.3f}, its update alone ({r['update_s']:.3f} s) "
+             f"{r['update_over_bare_prompt_once']:.3f}")
     return text + "\n\n" + targets_table(payload["targets"]) + "\n" + machine_line(payload["machine"])
 
 

@@ -290,7 +290,10 @@ def _learner_vlm_numbers(r: dict) -> str:
             f"with the frames): bare fwd+bwd on padded rows {t['bare']:.0f} tok/s; learner ref log-probs + update "
             f"{t['learner']:.0f} tok/s with prompt and frames once per group ({patches['learner']:.0f} vision "
             f"patches per group pass), {t['learner_padded']:.0f} on padded rows ({patches['learner_padded']:.0f}): "
-            f"{r['prompt_once_speedup']:.2f}x")
+            f"{r['prompt_once_speedup']:.2f}x" + (
+                f"; bare fwd+bwd with prompt and frames once {t['bare_prompt_once']:.0f} tok/s, against which the "
+                f"learner is {r['learner_over_bare_prompt_once']:.3f} and its update alone "
+                f"{r['update_over_bare_prompt_once']:.3f}" if "bare_prompt_once" in t else ""))
 
 
 def _scoring_numbers(r: dict) -> str:

@@ -375,7 +375,9 @@ def test_the_vlm_learner_bench_runs_and_counts_the_frames_each_side_encodes(tmp_
     payload = json.loads(out.read_text())
     check_payload(payload)
     r = payload["results"]
-    assert r["patches_per_group_pass"] == {"bare": 3 * 2 * 16, "learner": 2 * 16, "learner_padded": 3 * 2 * 16}
+    assert r["patches_per_group_pass"] == {"bare": 3 * 2 * 16, "bare_prompt_once": 2 * 16, "learner": 2 * 16,
+                                           "learner_padded": 3 * 2 * 16}
+    assert r["learner_over_bare_prompt_once"] == pytest.approx(r["median_s"]["bare_prompt_once"] / r["median_s"]["learner"])
     assert r["trained_tokens"] == 3 * 4 and r["prompt_positions"] == 2 + 2 * (1 + 16 // 4 + 1) + 8
     assert r["prompt_once_speedup"] == pytest.approx(r["median_s"]["learner_padded"] / r["median_s"]["learner"])
     assert payload["targets"][0]["value"] == pytest.approx(r["median_s"]["bare"] / r["median_s"]["learner"])
@@ -383,6 +385,9 @@ def test_the_vlm_learner_bench_runs_and_counts_the_frames_each_side_encodes(tmp_
     doc = (tmp_path / "RESULTS.md").read_text()
     assert report.VLM_BEGIN in doc and "synthetic Qwen2-VL" in doc
     assert f"| learner_vlm | {payload['targets'][0]['target']} | {r['learner_over_bare']:.3f} | >= 0.7 |" in doc
+    assert f"against which the learner is {r['learner_over_bare_prompt_once']:.3f}" in doc
+    assert len(r["update_runs_s"]) == 1 and 0 < r["update_s"] < r["median_s"]["learner"]
+    assert f"its update alone {r['update_over_bare_prompt_once']:.3f}" in doc
 
 
 def test_the_sharded_learner_bench_measures_both_starts_of_a_two_rank_group(tmp_path, capsys):
