@@ -186,10 +186,15 @@ def _progress(ego: _Ego, arrays: SceneArrays) -> float:
 
 def _ego_progress(progress: float, multiplier: float, reference: float) -> float:
     """SPEC 2.2: progress times NC x DAC over the larger of it and the reference's; 1 if both are
-    below 5 m, whatever NC x DAC (as NAVSIM; the PDMS is 0 there anyway when NC x DAC is)."""
+    below 5 m, except where NC x DAC = 0, which is 0: NAVSIM v1.1's scorer, which SPEC 2.2 says to
+    follow (`PDMScorer._aggregate_scores` zeroes the below-threshold EP of a proposal whose
+    multiplicative metrics are 0); SPEC's one-line summary leaves that case out. The PDMS is 0
+    there either way."""
     own = progress * multiplier
     best = max(own, reference)
-    return own / best if best > PROGRESS_THRESHOLD else 1.0
+    if best > PROGRESS_THRESHOLD:
+        return own / best
+    return 1.0 if multiplier > 0.0 else 0.0
 
 
 def pdm_score(poses, scene: Scene) -> PDMResult:

@@ -61,16 +61,17 @@ def test_rear_ended_while_stopped_is_not_at_fault():
     assert r.ep == 1.0 and r.score == 1.0  # both progresses below 5 m
 
 
-def test_ep_is_one_below_5_m_even_where_nc_times_dac_is_zero():
-    """SPEC 2.2: EP is 1 if both progresses are below 5 m. It was 0 wherever NC x DAC = 0 (found by
-    review): the PDMS is 0 there either way, but the reported EP mean of such samples was low. A
-    car parked 8 m ahead (its rear 5.75 m) of an ego at 1 m/s, whose front (4.05 m) reaches it at
-    about 1.7 s: own progress 4 m x NC 0 = 0 m, reference 2 m."""
+def test_ep_below_5_m_is_zero_where_nc_times_dac_is_zero_as_navsims_scorer_gives():
+    """SPEC 2.2 sums EP up as "1 if both are below 5 m"; NAVSIM v1.1's scorer, which SPEC 2.2 says
+    to follow, gives 0 there to a proposal whose NC x DAC is 0 (PDMScorer._aggregate_scores), and
+    so does this one (a review read SPEC's line alone; a second one checked NAVSIM's source). A car
+    parked 8 m ahead (its rear 5.75 m) of an ego at 1 m/s, whose front (4.05 m) reaches it at
+    about 1.7 s: own progress 4 m x NC 0 = 0 m, reference 2 m. The PDMS is 0 either way."""
     r = pdm_score(straight_poses(1.0), road_scene([parked("car", 8.0, 0.0)], v0=1.0, reference_progress=2.0))
     assert (r.nc, r.dac) == (0.0, 1.0) and r.progress == pytest.approx(4.0, abs=0.05)
-    assert r.ep == 1.0 and r.score == 0.0
-    far = pdm_score(straight_poses(1.0), road_scene([parked("car", 8.0, 0.0)], v0=1.0, reference_progress=6.0))
-    assert far.nc == 0.0 and far.ep == 0.0  # the reference got past 5 m: 0 m / 6 m
+    assert r.ep == 0.0 and r.score == 0.0
+    clear = pdm_score(straight_poses(1.0), road_scene(v0=1.0, reference_progress=2.0))  # the same drive, no car
+    assert (clear.nc, clear.dac, clear.ep) == (1.0, 1.0, 1.0)  # 4 m and 2 m: both below 5 m
 
 
 def test_rear_ended_while_moving_is_not_at_fault():
