@@ -193,7 +193,8 @@ class BufferConfig(_Section):
                                                              "with the redis backend starts).")
     hq_threshold: float | None = Field(None, gt=0, le=10, description="delta_hq for the buffer and the search's early stop; unset uses the job's reward's (SPEC 1: 2.05 NAVSIM, 1.8 nuScenes).")
     namespace: str | None = Field(None, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$",
-                                  description="Buffer namespace; unset uses the job name (the service uses the job id).")
+                                  description="Buffer namespace; unset: the job name and a digest of its resolved out_dir "
+                                              "(the service uses the job id).")
 
 
 class RayConfig(_Section):

@@ -6,6 +6,7 @@ same pieces inside Ray actors.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 from typing import Sequence
@@ -56,12 +57,24 @@ def make_engine(job: JobConfig, model_dir: str, version: int = 0):
     return VLLMEngine(model_dir, engine_config(job), version=version)
 
 
+def buffer_namespace(job: JobConfig) -> str:
+    """`buffer.namespace`, else the job name and a digest of its resolved out_dir. The name alone
+    (what it was) let two runs on one Redis share a buffer, the default name included, and a fresh
+    start clears its buffer: the second run emptied the first's, and each trained on the other's
+    entries (found by review). A resume from the same out_dir, however spelled, finds its entries;
+    a run moved elsewhere needs `buffer.namespace` set to keep them. The service sets `job-<id>`."""
+    if job.buffer.namespace:
+        return job.buffer.namespace
+    digest = hashlib.sha256(os.path.realpath(job.out_dir).encode()).hexdigest()[:12]
+    return f"{job.name}-{digest}"
+
+
 def make_buffer(job: JobConfig):
-    """The job's high-quality buffer, namespaced by the job name (None in grpo mode)."""
+    """The job's high-quality buffer (`buffer_namespace`; None in grpo mode)."""
     if job.mode == "grpo":
         return None
     threshold = job.hq_threshold
-    namespace = job.buffer.namespace or job.name
+    namespace = buffer_namespace(job)
     if job.buffer.backend == "redis":
         from buffer.redis_buffer import RedisBuffer
 

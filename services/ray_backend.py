@@ -310,11 +310,11 @@ class ActorBuffer(HighQualityBuffer):
 
 def shared_buffer(job: JobConfig, prefix: str) -> HighQualityBuffer | None:
     """The job's buffer as the driver sees it (None in grpo mode); see the module docstring."""
-    from qsgrpo.local import make_buffer
+    from qsgrpo.local import buffer_namespace, make_buffer
 
     if job.mode == "grpo" or job.buffer.backend == "redis":
         return make_buffer(job)
-    namespace = job.buffer.namespace or job.name
+    namespace = buffer_namespace(job)
     handle = BufferActor.options(**buffer_options(prefix)).remote(namespace, job.hq_threshold)
     return ActorBuffer(handle, namespace, job.hq_threshold)
 
@@ -323,11 +323,11 @@ def actor_side_buffer(job: JobConfig, buffer_actor: str | None) -> HighQualityBu
     """The job's buffer inside a rollout actor: the named buffer actor's proxy, or its own client.
     (The actor gets the NAME: a handle among constructor arguments would live in the object
     store, and Ray warns that a restart fails if that object is lost.)"""
-    from qsgrpo.local import make_buffer
+    from qsgrpo.local import buffer_namespace, make_buffer
 
     if buffer_actor is None:
         return make_buffer(job)
-    return ActorBuffer(ray.get_actor(buffer_actor), job.buffer.namespace or job.name, job.hq_threshold)
+    return ActorBuffer(ray.get_actor(buffer_actor), buffer_namespace(job), job.hq_threshold)
 
 
 # ------------------------------------------------------------------------------- rollout actors

@@ -107,6 +107,35 @@ def _steps(out_dir):
     return [json.loads(r)["step"] for r in (Path(out_dir) / "metrics.jsonl").read_text().splitlines()]
 
 
+def test_two_runs_on_one_redis_keep_their_own_buffers_unless_told_to_share(redis_server, tmp_path, monkeypatch):
+    """A command-line job's Redis buffer was namespaced by the job name alone, so two runs of the
+    default name (different out_dirs) shared one: each trained on the other's entries, and the
+    second's fresh start (`buffer.clear()`) emptied the first's (found by review). The default
+    namespace now holds a digest of the resolved out_dir; a resume from it, however spelled, finds it."""
+    from qsgrpo.config import JobConfig
+    from qsgrpo.local import buffer_namespace, make_buffer
+
+    monkeypatch.chdir(tmp_path)
+
+    def config(out_dir: str, **buffer) -> JobConfig:
+        return JobConfig.model_validate({"out_dir": out_dir,
+                                         "buffer": {"backend": "redis", "url": redis_server, **buffer}})
+
+    first, second = config("runs/a"), config("runs/b")
+    assert first.name == second.name == "toy-qs-grpo"  # the default, not set by either
+    a, b = make_buffer(first), make_buffer(second)
+    assert a.offer(entry("s1", 2.2)) and len(a) == 1
+    assert b.get("s1") is None
+    b.clear()  # the second run's fresh start
+    assert a.get("s1") == entry("s1", 2.2) and len(a) == 1
+    for spelling in ("runs/a/", "./runs/a", str(tmp_path / "runs" / "a")):  # the resume of the first
+        assert buffer_namespace(config(spelling)) == buffer_namespace(first)
+        assert make_buffer(config(spelling)).get("s1") == entry("s1", 2.2)
+    assert buffer_namespace(config("runs/b", namespace="shared")) == "shared"  # told to: one namespace
+    assert make_buffer(config("runs/c", namespace="shared")).offer(entry("s2", 2.1))
+    assert make_buffer(config("runs/d", namespace="shared")).get("s2") == entry("s2", 2.1)
+
+
 def test_a_resume_without_a_checkpoint_starts_its_metrics_over(job):
     """A crash before the first checkpoint (checkpoint_every 5, iterations 1-4): the resumed run starts at
     step 0 and appends its rows again. Before, metrics.jsonl then read 1, 2, 3, 1, 2, 3, 4."""

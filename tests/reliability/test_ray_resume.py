@@ -104,6 +104,7 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
                                                                   figures):
     import ray
 
+    from qsgrpo.local import buffer_namespace
     from qsgrpo.run import run_training
 
     cache = tmp_path / "toy"
@@ -117,7 +118,7 @@ def test_a_stopped_ray_job_resumes_to_the_uninterrupted_weights(local_ray, toy_c
     kill_job_actors(straight.name)
 
     job = job_config("resume-stopped", tmp_path / "stopped", cache, redis_server)
-    store, key = redis.Redis.from_url(redis_server), f"qsgrpo:hq:{job.name}"
+    store, key = redis.Redis.from_url(redis_server), f"qsgrpo:hq:{buffer_namespace(job)}"
     done: list[int] = []
     first = run_training(job, on_iteration=lambda step, metrics: done.append(step),
                          should_stop=lambda: len(done) >= STOP_AFTER)
