@@ -69,6 +69,15 @@ def buffer_namespace(job: JobConfig) -> str:
     return f"{job.name}-{digest}"
 
 
+def with_buffer_namespace(job: JobConfig) -> JobConfig:
+    """`job` with `buffer.namespace` set to `buffer_namespace(job)`, fixed in the process that starts
+    the job: a rollout actor opening its own Redis buffer runs in a working directory of Ray's, where
+    a relative out_dir resolves elsewhere (found by review of the digest)."""
+    if job.buffer.namespace:
+        return job
+    return job.model_copy(update={"buffer": job.buffer.model_copy(update={"namespace": buffer_namespace(job)})})
+
+
 def make_buffer(job: JobConfig):
     """The job's high-quality buffer (`buffer_namespace`; None in grpo mode)."""
     if job.mode == "grpo":

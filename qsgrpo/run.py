@@ -26,7 +26,7 @@ from driving.schema import Sample
 from qsgrpo import jsondata
 from qsgrpo.checkpoint import write_atomic
 from qsgrpo.config import PATH_FIELDS, ConfigRefused, JobConfig, check_redis_url, file_in_the_way
-from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine
+from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine, with_buffer_namespace
 from qsgrpo.loop import resume_step, train
 
 log = logging.getLogger(__name__)
@@ -576,6 +576,7 @@ def build_backend(job: JobConfig, model_dir: Path, engine, tokenizer, processor=
     cores: 30 s from submission to all ready, against 41 s one after the other). Both go into the
     job's placement group, reserved before either is submitted (`services.ray_backend.JobPlacement`);
     `release_backend` removes them when the run ends, or here if either fails to start."""
+    job = with_buffer_namespace(job)  # every buffer of the job, in any process, on one namespace
     if job.ray.backend == "ray":
         from services.ray_backend import JobPlacement, RayRollouts, ensure_ray
         from services.ray_learner import RayLearner

@@ -136,6 +136,44 @@ def test_two_runs_on_one_redis_keep_their_own_buffers_unless_told_to_share(redis
     assert make_buffer(config("runs/d", namespace="shared")).get("s2") == entry("s2", 2.1)
 
 
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_every_buffer_of_a_job_gets_the_namespace_its_starting_process_resolved(tmp_path, monkeypatch, backend):
+    """The default namespace resolves the out_dir, and a Ray rollout actor that opens its own Redis
+    buffer runs in a working directory of Ray's: `build_backend` fixes the namespace first, so the
+    job every backend piece gets carries it (Ray's actors stand in: only the job they get is read)."""
+    import qsgrpo.run as run
+    from qsgrpo.config import JobConfig
+    from qsgrpo.local import buffer_namespace
+
+    monkeypatch.chdir(tmp_path)
+    job = JobConfig.model_validate({"out_dir": "runs/a", "ray": {"backend": backend},
+                                    "buffer": {"backend": "redis", "url": "redis://127.0.0.1:1/0"}})
+    expected, handed = buffer_namespace(job), []
+    monkeypatch.setattr(run, "build_learner", lambda job, *args: handed.append(job))
+    monkeypatch.setattr("actor.worker.RolloutWorker", lambda engine, buffer, tokenizer, job, processor: handed.append(job))
+    monkeypatch.setattr(run, "make_buffer", lambda job: None)
+
+    class Stand:
+        def __init__(self, job, *args, **kwargs):
+            handed.append(job)
+
+        def wait(self):
+            pass
+
+        def ready(self):
+            pass
+
+    for name in ("JobPlacement", "RayRollouts"):
+        monkeypatch.setattr(f"services.ray_backend.{name}", Stand)
+    monkeypatch.setattr("services.ray_backend.ensure_ray", lambda job: None)
+    monkeypatch.setattr("services.ray_learner.RayLearner", Stand)
+    run.build_backend(job, tmp_path / "model", None, None)
+    assert handed and {j.buffer.namespace for j in handed} == {expected}
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")  # where an actor may run: the relative out_dir resolves elsewhere
+    assert buffer_namespace(handed[-1]) == expected != buffer_namespace(job)
+
+
 def test_a_resume_without_a_checkpoint_starts_its_metrics_over(job):
     """A crash before the first checkpoint (checkpoint_every 5, iterations 1-4): the resumed run starts at
     step 0 and appends its rows again. Before, metrics.jsonl then read 1, 2, 3, 1, 2, 3, 4."""
