@@ -61,8 +61,9 @@ def buffer_namespace(job: JobConfig) -> str:
     """`buffer.namespace`, else the job name and a digest of its resolved out_dir. The name alone
     (what it was) let two runs on one Redis share a buffer, the default name included, and a fresh
     start clears its buffer: the second run emptied the first's, and each trained on the other's
-    entries (found by review). A resume from the same out_dir, however spelled, finds its entries;
-    a run moved elsewhere needs `buffer.namespace` set to keep them. The service sets `job-<id>`."""
+    entries (found by review). A resume from the same out_dir, however spelled, finds its entries; a
+    run started before this default (its entries under the name alone) resumes onto them with
+    `buffer.namespace` set to the name, a change a resume may make. The service sets `job-<id>`."""
     if job.buffer.namespace:
         return job.buffer.namespace
     digest = hashlib.sha256(os.path.realpath(job.out_dir).encode()).hexdigest()[:12]

@@ -292,7 +292,7 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
 # ids among it), and where its processes, learner (a checkpoint holds CPU tensors whatever the
 # device) and buffer live (a `buffer.url` naming another server is logged: the entries found so far
 # are where the old one keeps them). Everything else would train differently after the resume.
-RESUMABLE_CHANGES = ("iterations", "evaluate", "buffer.url", "ray.", "optim.device")
+RESUMABLE_CHANGES = ("iterations", "evaluate", "buffer.url", "buffer.namespace", "ray.", "optim.device")
 
 
 def without_password(url: str) -> str:

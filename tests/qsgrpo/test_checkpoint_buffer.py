@@ -227,9 +227,12 @@ def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypa
     with pytest.raises(ValueError, match=r"optim\.lr was 5e-05, now 0\.001, search\.k was 6, now 4"):
         run.run_training(load_config(overrides={**base, "optim.lr": 1e-3, "search.k": 4}), resume=True)
     assert (tmp_path / "run" / "config.json").read_text() == saved and built == [10]  # refused before any work
-    run.run_training(load_config(overrides={**base, "iterations": 20, "evaluate": True, "ray.rollout_actors": 3}),
-                     resume=True)
+    # buffer.namespace may change too: a run from before the out_dir digest resumes onto its entries,
+    # kept under the job name alone (found by review)
+    run.run_training(load_config(overrides={**base, "iterations": 20, "evaluate": True, "ray.rollout_actors": 3,
+                                            "buffer.namespace": "toy-qs-grpo"}), resume=True)
     assert built == [10, 20]
+    base["buffer.namespace"] = "toy-qs-grpo"  # what the run's config.json holds now
     # Fewer iterations than the run has (a `--resume` that forgot `--set iterations=20`) are refused too.
     with pytest.raises(ValueError, match=r"iterations was 20, now 10 .*may raise iterations, not lower them"):
         run.run_training(load_config(overrides=base), resume=True)
