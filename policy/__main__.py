@@ -98,8 +98,9 @@ def _existing(kind: str):
     """An argparse type: a path that exists and is a file (`kind` "file") or a directory ("dir")."""
     def check(value: str) -> str:
         path = Path(value)  # a file may be a pipe (`--eval /dev/stdin`): anything but a directory
-        if not (path.exists() and not path.is_dir() if kind == "file" else path.is_dir()):
-            raise argparse.ArgumentTypeError(f"{value} is not an existing {'file' if kind == 'file' else 'directory'}")
+        found = path.is_dir() if kind == "dir" else path.exists() and not path.is_dir()
+        if not found:
+            raise argparse.ArgumentTypeError(f"{value} is not an existing {'directory' if kind == 'dir' else 'file'}")
         return value
     return check
 

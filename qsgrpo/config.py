@@ -12,7 +12,7 @@ import re
 import types
 import typing
 from pathlib import Path
-from typing import Literal
+from typing import Iterator, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
@@ -54,6 +54,18 @@ class _Section(BaseModel):
 PATH_FIELDS: tuple[tuple[str, ...], ...] = (
     ("out_dir",), ("policy", "cache_dir"), ("policy", "model_path"), ("data", "hard_split"),
 )
+
+
+def path_slots(config: dict) -> Iterator[tuple[tuple[str, ...], dict]]:
+    """(field, the dict holding it) for each of `PATH_FIELDS` in a dumped JobConfig: read or set the
+    value at `holder[field[-1]]`."""
+    for field in PATH_FIELDS:
+        holder = config
+        for part in field[:-1]:
+            holder = holder[part]
+        yield field, holder
+
+
 TOY_BUILD_ENTRIES = frozenset({"manifest.json", "data", "model"})  # what policy.build writes into <cache_dir>/<preset>
 
 

@@ -25,7 +25,7 @@ from driving.datasets import load_jsonl, write_jsonl
 from driving.schema import Sample
 from qsgrpo import jsondata
 from qsgrpo.checkpoint import write_atomic
-from qsgrpo.config import PATH_FIELDS, ConfigRefused, JobConfig, check_redis_url, file_in_the_way
+from qsgrpo.config import ConfigRefused, JobConfig, check_redis_url, file_in_the_way, path_slots
 from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine, with_buffer_namespace
 from qsgrpo.loop import resume_step, train
 
@@ -407,12 +407,9 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
 
 def _same_paths(config: dict) -> dict:
     """`config` (a dumped JobConfig) with each path field resolved from the working directory."""
-    for *sections, leaf in PATH_FIELDS:
-        parent = config
-        for part in sections:
-            parent = parent[part]
-        if isinstance(parent.get(leaf), str):
-            parent[leaf] = str(Path(parent[leaf]).resolve())
+    for field, holder in path_slots(config):
+        if isinstance(holder.get(field[-1]), str):
+            holder[field[-1]] = str(Path(holder[field[-1]]).resolve())
     return config
 
 

@@ -53,9 +53,8 @@ import re
 from pathlib import Path
 from typing import Any, Iterator
 
-from qsgrpo.config import PATH_FIELDS, BufferConfig, JobConfig, file_in_the_way, is_toy_build
+from qsgrpo.config import BufferConfig, JobConfig, file_in_the_way, is_toy_build, path_slots
 from services.registry import OutDirTaken
-
 
 
 def _error(loc: tuple[str, ...], msg: str, kind: str, value: Any) -> dict[str, Any]:
@@ -214,10 +213,7 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
         data["buffer"]["backend"] = "redis"
     errors = [_error(loc, "number must be finite", "finite_number", str(value))
               for loc, value in nonfinite_numbers(data)]
-    for loc in PATH_FIELDS:
-        parent = data
-        for part in loc[:-1]:
-            parent = parent[part]
+    for loc, parent in path_slots(data):
         value = parent[loc[-1]]
         if value is None:
             continue

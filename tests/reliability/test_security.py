@@ -30,8 +30,7 @@ import pytest
 import redis
 import yaml
 
-from qsgrpo.config import JobConfig
-from services.paths import PATH_FIELDS
+from qsgrpo.config import PATH_FIELDS, JobConfig
 from tests.compose import COMPOSE, NO_COMPOSE
 from tests.reliability.helpers import REPO
 
