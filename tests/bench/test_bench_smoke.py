@@ -130,6 +130,14 @@ class _ColdCacheEngine:
         self.events.append("reset")
 
 
+class _SeedRecording(_ColdCacheEngine):
+    """Also records each request's seed."""
+
+    def sample(self, requests):
+        self.events.extend(("seed", r.seed) for r in requests)
+        return super().sample(requests)
+
+
 def test_every_timed_random_prefix_call_starts_with_an_empty_prefix_cache():
     engine = _ColdCacheEngine()
     out = bench_engine.throughput(engine, [(1, 2), (3, 4)], n=2, max_tokens=3, repeats=2)
@@ -140,12 +148,7 @@ def test_every_timed_random_prefix_call_starts_with_an_empty_prefix_cache():
 def test_the_random_prefix_rate_is_measured_on_unseeded_requests():
     """Batched sampling's headline rate seeded every request, vLLM's slower per-request path, though
     no job's rollout does and the docs said neither side seeds (found by review)."""
-    class Recording(_ColdCacheEngine):
-        def sample(self, requests):
-            self.events.extend(("seed", r.seed) for r in requests)
-            return super().sample(requests)
-
-    engine = Recording()
+    engine = _SeedRecording()
     bench_engine.throughput(engine, [(1, 2), (3, 4)], n=2, max_tokens=3, repeats=1)
     assert [e for e in engine.events if isinstance(e, tuple)] == [("seed", None)] * 3
 
@@ -158,12 +161,7 @@ def test_neither_side_of_search_vs_plain_seeds_its_requests(toy_cache):
     from policy.tokenizer import load_tokenizer
     from qsgrpo.config import load_config
 
-    class Recording(_ColdCacheEngine):
-        def sample(self, requests):
-            self.events.extend(("seed", r.seed) for r in requests)
-            return super().sample(requests)
-
-    engine = Recording()
+    engine = _SeedRecording()
     job = load_config(overrides={"policy.preset": "tiny", "policy.cache_dir": str(toy_cache)})
     samples = generate_samples(2, 0, split="train")
     out = bench_engine.search_vs_plain(engine, load_tokenizer(toy_cache / "tiny" / "model"), samples, job, 2)
