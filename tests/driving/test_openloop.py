@@ -55,6 +55,40 @@ def test_steps_where_the_ground_truth_collides_are_excluded():
     assert r.collision == {1: 0.0, 2: 0.0, 3: 0.0}
 
 
+def test_excluded_steps_stay_in_the_denominator():
+    # SPEC 2.1: a step where the ground truth collides leaves the numerator, not the denominator.
+    expert = straight_poses(8.0)
+    pred = expert.copy()
+    pred[:, 1] += 3.0
+    on_expert = box_agent("gt", {2: (expert[1, 0], 0.0)})  # on the expert point at 1.0 s
+    on_pred = box_agent("pred", {4: (pred[3, 0] + 0.5, 3.0)})  # on the predicted point at 2.0 s
+    r = open_loop(pred, sample_for(road_scene([on_expert, on_pred]), expert))
+    np.testing.assert_array_equal(r.gt_collides, [False, True, False, False, False, False])
+    np.testing.assert_array_equal(r.collides, [False, False, False, True, False, False])
+    assert r.collision == pytest.approx({1: 0.0, 2: 1 / 4, 3: 1 / 6})  # not 1/3 and 1/5
+    agg = aggregate_open_loop([r])
+    assert agg["col_2s"] == pytest.approx(25.0) and agg["col_3s"] == pytest.approx(100 / 6)  # percent
+    assert agg["col_avg"] == pytest.approx((0.0 + 25.0 + 100 / 6) / 3)
+
+
+def test_ego_box_is_4084_by_185_centred_half_a_metre_ahead():
+    # SPEC 2.1's box, its edges found by agents of 0.5 m x 0.5 m (half size 0.25) placed just
+    # inside and just outside each: 2.042 + 0.5 + 0.25 ahead, 2.042 - 0.5 + 0.25 behind, 0.925 + 0.25 aside.
+    expert = straight_poses(8.0)
+    px, py = expert[0, 0] + 10.0, 20.0
+    pred = expert.copy()
+    pred[0] = [px, py, 0.0]
+
+    def hits(dx, dy):
+        agent = box_agent("a", {1: (px + dx, py + dy)}, length=0.5, width=0.5)
+        return bool(open_loop(pred, sample_for(road_scene([agent]), expert)).collides[0])
+
+    for inside, outside in ((2.77, 2.81), (-1.77, -1.81)):
+        assert hits(inside, 0.0) and not hits(outside, 0.0), (inside, outside)
+    for side in (1.0, -1.0):
+        assert hits(0.0, 1.15 * side) and not hits(0.0, 1.20 * side)
+
+
 def test_ego_box_is_translated_not_rotated():
     # Box 4.084 x 1.85 centred 0.5 m ahead of the point, axes fixed to the t = 0 frame. A small
     # agent 1.8 m ahead of the point touches it; one 1.8 m to the side does not (half width 0.925
@@ -77,6 +111,10 @@ def test_aggregate_means_and_percent():
     off3[:, 1] += 3.0
     agg = aggregate_open_loop([open_loop(off1, sample), open_loop(off3, sample)])
     assert agg["l2_1s"] == pytest.approx(2.0) and agg["l2_avg"] == pytest.approx(2.0)
+    growing = expert.copy()
+    growing[:, 0] += 0.1 * np.arange(1, 9)  # L2 0.15 / 0.25 / 0.35 at 1 / 2 / 3 s
+    rising = aggregate_open_loop([open_loop(growing, sample)])
+    assert rising["l2_avg"] == pytest.approx((0.15 + 0.25 + 0.35) / 3)  # the mean of the horizons
     assert agg["col_avg"] == 0.0 and agg["n"] == 2.0
     with pytest.raises(ValueError):
         aggregate_open_loop([])

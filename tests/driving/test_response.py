@@ -62,6 +62,8 @@ def test_whitespace_between_and_around_tags_is_allowed():
         (GOOD.replace("Plan: keep lane.", "Plan <think_step>nested</think_step>"), "not closed"),
         (GOOD[:-5], "never closed"),
         (GOOD.replace("</think_step>", "", 1), "not closed"),
+        (GOOD.replace("</meta_action>", "</think_step>"), "not closed"),  # closed by another tag's close
+        (GOOD.replace("</think_step><think_step>", "</think_step>junk<think_step>"), "outside"),  # between units
         (GOOD.replace("<think_step>", "</think_step>", 1), "unexpected"),
         (GOOD.replace("(4.25, -0.80, 0.08)", ""), "unparseable point 8"),
         (GOOD.replace(", (4.25, -0.80, 0.08)", ""), "got 7"),

@@ -55,6 +55,18 @@ def test_nuscenes_uses_only_the_first_six_points(sample):
     assert navsim["l2"] == pytest.approx(10.0 / 8) and navsim["fde"] == pytest.approx(5.0)
 
 
+def test_fde_is_the_last_points_error_and_headings_do_not_count(sample):
+    # SPEC 1: FDE_H = ||p_hat_H - p_H||, displacements from positions only.
+    pred = np.asarray(sample.expert, dtype=float).copy()
+    pred[2, 1] += 2.0  # 2 m off at point 3 only: in L2_6, not in FDE_6
+    parts = reward_breakdown(text_for(pred), sample, "nuscenes")
+    assert parts["l2"] == pytest.approx(2.0 / 6) and parts["fde"] == pytest.approx(0.0)
+    turned = np.asarray(sample.expert, dtype=float).copy()
+    turned[:, 2] += 1.0  # every heading 1 rad off, positions exact
+    parts = reward_breakdown(text_for(turned), sample, "nuscenes")
+    assert parts["l2"] == 0.0 and parts["fde"] == 0.0 and parts["total"] == pytest.approx(2.2)
+
+
 def test_navsim_adds_the_pdm_score(sample):
     scene = road_scene([parked("cone", 40.0, 0.0, kind="static", length=0.5, width=0.5)], v0=8.0,
                        reference_progress=32.0)
