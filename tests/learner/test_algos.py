@@ -135,16 +135,18 @@ def test_clipping_on_hand_made_ratios():
     ratios = torch.tensor([0.5, 0.9, 1.1, 1.5])
     old = torch.full((1, 4), -1.0)
     mask = torch.ones(1, 4, dtype=torch.bool)
-    for a in (2.0, -2.0):
+    for a in (2.0, -2.0, 0.0):
         logp = (old + torch.log(ratios)).requires_grad_(True)
         adv = torch.tensor([a])
         loss, stats = policy_loss(logp, old, logp.detach(), adv, mask, clip_eps=0.2, beta=0.0)
         if a > 0:  # min picks the clipped 1.2*A above 1+eps; below 1-eps rho*A is already smaller
             per_token = [0.5 * a, 0.9 * a, 1.1 * a, 1.2 * a]
             clipped = [False, False, False, True]
-        else:  # A < 0: the clipped 0.8*A is smaller below 1-eps; above 1+eps rho*A is smaller
+        elif a < 0:  # A < 0: the clipped 0.8*A is smaller below 1-eps; above 1+eps rho*A is smaller
             per_token = [0.8 * a, 0.9 * a, 1.1 * a, 1.5 * a]
             clipped = [True, False, False, False]
+        else:  # A = 0: both branches are 0, so no token counts as clipped, whatever its ratio
+            per_token, clipped = [0.0] * 4, [False] * 4
         assert abs(float(loss.detach()) - (-sum(per_token) / 4)) < 1e-6
         assert abs(float(stats["clip_frac"]) - sum(clipped) / 4) < 1e-7
         loss.backward()
@@ -195,6 +197,8 @@ def test_batch_loss_is_mean_over_groups():
     assert abs(float(loss) - sum(float(l) for l, _ in singles) / 3) < 1e-7
     assert float(stats["tokens"]) == sum(float(g[4].sum()) for g in groups)
     assert float(stats["ratio_max"]) == max(float(s["ratio_max"]) for _, s in singles)
+    assert float(stats["ratio_min"]) == min(float(s["ratio_min"]) for _, s in singles)
+    assert len({float(s["ratio_min"]) for _, s in singles}) == 3  # so the minimum is not every group's
     with pytest.raises(ValueError):
         batch_loss([])
 
