@@ -64,7 +64,10 @@ def test_full_search_visits_q_choices_and_stats_by_hand():
 
 def test_omega_root_apart_from_omega_mcts_and_full_responses():
     engine = ScriptedEngine(scenario(), version=7)
-    (res,) = search_many(engine, [task()], config())
+    scored: list[str] = []  # every text the search handed to r (SPEC 3: each full response is scored)
+    rule = reward_by_meta(REWARDS)
+    (res,) = search_many(engine, [SearchTask("x", P, lambda text: scored.append(text) or rule(text))], config())
+    assert scored == [r.text for r in res.omega_mcts]  # the whole response, units included, not the suffix
     assert len(res.omega_mcts) == 12 and res.omega_root == res.omega_mcts[:4]
     assert [r.reward for r in res.omega_root] == [1.0, 0.4, 0.9, 0.0]
     assert [r.depth for r in res.omega_mcts] == [0] * 4 + [1] * 8
@@ -81,12 +84,20 @@ def test_omega_root_apart_from_omega_mcts_and_full_responses():
     (3, 0.9, 1, True),   # 4 responses > 3 and max r = 1.0 >= 0.9 after simulation 1
     (4, 0.9, 2, True),   # |Omega| = 4 is not > 4: one more simulation
     (3, 1.1, 3, False),  # never reaches delta_hq: the whole budget K = 3
+    (3, 1.0, 1, True),   # max r equal to delta_hq is enough (SPEC 3: max r >= delta_hq)
 ])
 def test_early_stop(g, hq, sims, stopped):
     engine = ScriptedEngine(scenario())
     (res,) = search_many(engine, [task()], config(g=g, hq_threshold=hq))
     assert res.stats.simulations == sims == len(engine.sample_calls)
     assert res.stats.early_stopped is stopped and len(res.omega_mcts) == 4 * sims
+
+
+def test_every_request_samples_at_the_jobs_temperature_and_top_p():
+    engine = ScriptedEngine(scenario())
+    search_many(engine, [task()], config(temperature=0.7, top_p=0.9))
+    requests = [r for call in engine.sample_calls for r in call]
+    assert len(requests) == 3 and {(r.temperature, r.top_p) for r in requests} == {(0.7, 0.9)}
 
 
 def test_depth_limit_ends_search_by_exhaustion():
@@ -104,13 +115,15 @@ def test_a_policy_that_writes_a_newline_between_units_is_searched_below_depth_on
     and the tree was exhausted after two simulations), and a deep response is the exact text."""
     nl = [NEWLINE]
     a_c = P + tuple(A + nl + C)
-    engine = ScriptedEngine({P: [s(A, nl, B, nl, terminal(50))] * 4,
-                             P + tuple(A): [s(nl, C, nl, terminal(51))] * 4,
-                             a_c: [s(nl, terminal(52))] * 4})
+    engine = ScriptedEngine({P: [s(A, nl, B, nl, terminal(50), lp=-0.1)] * 4,
+                             P + tuple(A): [s(nl, C, nl, terminal(51), lp=-0.3)] * 4,
+                             a_c: [s(nl, terminal(52), lp=-0.7)] * 4})
     (res,) = search_many(engine, [task()], config(k=3))
     assert [[r.prefix_ids for r in call] for call in engine.sample_calls] == [[P], [P + tuple(A)], [a_c]]
     deep = res.omega_mcts[-1]
     assert deep.depth == 2 and deep.token_ids == tuple(A + nl + C + nl + terminal(52))
+    # each token's log-prob from the call that sampled it: both units' (depth 1 and 2), then the suffix's
+    assert deep.logprobs == (-0.1,) * len(A) + (-0.3,) * len(nl + C) + (-0.7,) * len(nl + terminal(52))
     assert deep.text == decode(A + nl + C + nl + terminal(52)) and deep.reward == REWARDS[52]
     assert [e.unit.text for e in res.tree.root.edges[0].child.edges] == ["\n" + decode(C)]
 

@@ -101,6 +101,11 @@ def test_sequence_prior_survives_very_long_units():
     long_a = unit(*range(10, 2010))
     expand_root(t, [comp(long_a, terminal(50), lp=-1.0), comp(B, terminal(52), lp=-1.0)], [0, 0])
     assert t.priors(t.root) == pytest.approx([0.0, 1.0], abs=1e-12)  # e^-2002 vs e^-3: no 0/0
+    both = tree(prior="sequence")  # every edge's score under exp's range: shifted by the top, still a softmax
+    long_b = unit(*range(3000, 4000))
+    expand_root(both, [comp(long_a, terminal(50), lp=-1.0), comp(long_b, terminal(52), lp=-1.0)], [0, 0])
+    assert both.priors(both.root) == pytest.approx([math.exp(-1000) / (1 + math.exp(-1000)), 1.0], abs=1e-12)
+    assert sum(both.priors(both.root)) == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("bad, expected", [
