@@ -26,8 +26,8 @@ def ids(meta, units=()):
     return [x for u in units for x in u] + terminal(meta)
 
 
-def config(g=4, b=4, k=2, rollouts=4, topup_rounds=3):
-    search = SearchConfig(close_step_id=CLOSE, k=k, b=b, g=g, hq_threshold=HQ, max_tokens=64)
+def config(g=4, b=4, k=2, rollouts=4, topup_rounds=3, **sampling):
+    search = SearchConfig(close_step_id=CLOSE, k=k, b=b, g=g, hq_threshold=HQ, max_tokens=64, **sampling)
     return GroupConfig(search=search, rollouts=rollouts, topup_rounds=topup_rounds)
 
 
@@ -69,7 +69,7 @@ def no_cache_script(mcts_reward_meta=70, root=None):
     }
 
 
-@pytest.mark.parametrize("best_reward, event", [(2.0, "stored"), (1.5, "none")])
+@pytest.mark.parametrize("best_reward, event", [(2.0, "stored"), (HQ, "stored"), (1.5, "none")])  # r >= delta_hq
 def test_no_cache_tau_star_is_mcts_best(best_reward, event):
     engine = ScriptedEngine(no_cache_script(), version=5)
     buffer = RecordingBuffer(engine)
@@ -83,7 +83,7 @@ def test_no_cache_tau_star_is_mcts_best(best_reward, event):
     assert group.buffer_event == event and len(engine.sample_calls) == 2 and engine.score_calls == []
     stored = buffer.get("x")
     if event == "stored":
-        assert (stored.text, stored.reward, stored.version) == (text(70, [A]), 2.0, 5) and group.buffer_written
+        assert (stored.text, stored.reward, stored.version) == (text(70, [A]), best_reward, 5) and group.buffer_written
     else:
         assert stored is None and buffer.offers == []
 
@@ -258,7 +258,9 @@ def test_many_samples_are_batched_per_round_with_one_score_call():
     ey = cached_entry(buffer, 90, 2.0, sample_id="y")
     ez = cached_entry(buffer, 90, 1.9, units=[B], sample_id="z")
     tasks = [task(P, "x"), task(Q, "y"), task((300,), "z", {**REWARDS, 90: 1.9}), task((400,), "w")]
-    groups = build_groups(engine, buffer, tasks, [None, ey, ez, None], config())
+    groups = build_groups(engine, buffer, tasks, [None, ey, ez, None], config(temperature=0.7, top_p=0.9))
+    # search, cache-branch and top-up rollouts all sample at the job's temperature and top_p
+    assert {(r.temperature, r.top_p) for c in engine.sample_calls for r in c} == {(0.7, 0.9)}
     assert [[(r.prefix_ids, r.n) for r in c] for c in engine.sample_calls] == [
         [(P, 4), ((400,), 4)], [(P + tuple(A), 4)],  # the search rounds of x and w
         [(Q, 4), ((300,), 4)],  # the cache branch's rollouts
@@ -274,7 +276,8 @@ def test_many_samples_are_batched_per_round_with_one_score_call():
 
 def test_grpo_groups_are_plain_rollouts():
     engine = ScriptedEngine({P: [t(61), t(61), t(62), t(80)], Q: [t(60)] * 4}, version=2)
-    groups = build_grpo_groups(engine, [task(P, "x"), task(Q, "y")], config().search)
+    groups = build_grpo_groups(engine, [task(P, "x"), task(Q, "y")], config(temperature=0.7, top_p=0.9).search)
+    assert {(r.temperature, r.top_p) for c in engine.sample_calls for r in c} == {(0.7, 0.9)}
     assert [[(r.prefix_ids, r.n) for r in c] for c in engine.sample_calls] == [[(P, 4), (Q, 4)]]
     x, y = groups
     assert [m.text for m in x.members] == [text(61), text(61), text(62), text(80)]  # no dedup, no reordering
