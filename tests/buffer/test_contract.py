@@ -296,6 +296,50 @@ def test_redis_retries_are_bounded(redis_launcher):
     assert 0.05 + 0.1 + 0.1 <= elapsed < 3.0  # three sleeps, then the error surfaces
 
 
+def test_backoff_doubles_up_to_its_cap_and_retries_only_connection_errors(monkeypatch):
+    import redis
+
+    from buffer import redis_buffer
+
+    slept: list[float] = []
+    monkeypatch.setattr(redis_buffer.time, "sleep", slept.append)
+    attempts: list[int] = []
+
+    def down(attempt):
+        attempts.append(attempt)
+        raise redis.exceptions.ConnectionError("down")
+
+    with pytest.raises(redis.exceptions.ConnectionError):
+        redis_buffer.call_with_backoff(down, retries=4, backoff_s=0.05, max_backoff_s=0.1)
+    assert attempts == [0, 1, 2, 3, 4] and slept == [0.05, 0.1, 0.1, 0.1]  # doubled, then held at the cap
+    slept.clear()
+    assert redis_buffer.call_with_backoff(lambda a: a if a == 2 else down(a), 5, 0.05, 1.0) == 2
+    assert slept == [0.05, 0.1]
+
+    def broken(attempt):
+        attempts.append(attempt)
+        raise redis.exceptions.ResponseError("a script error is not retried")
+
+    attempts.clear()
+    with pytest.raises(redis.exceptions.ResponseError):
+        redis_buffer.call_with_backoff(broken, 4, 0.05, 0.1)
+    assert attempts == [0]
+
+
+def test_an_offer_token_outlives_every_retry_of_its_offer():
+    """The module's rule for OFFER_TOKEN_TTL_S, with the default retries: every attempt may wait out
+    its connect and socket timeouts, plus the backoffs between attempts."""
+    import inspect
+
+    from buffer.redis_buffer import OFFER_TOKEN_TTL_S, RedisBuffer
+
+    init = inspect.signature(RedisBuffer.__init__).parameters
+    retries, backoff, cap = (init[k].default for k in ("retries", "backoff_s", "max_backoff_s"))
+    timeout = inspect.signature(RedisBuffer.from_url).parameters["socket_timeout_s"].default
+    backoffs = sum(min(backoff * 2 ** i, cap) for i in range(retries))
+    assert OFFER_TOKEN_TTL_S >= (retries + 1) * 2 * timeout + backoffs  # about 97 s with the defaults
+
+
 class LosesReplies:
     """The offer script of a RedisBuffer, with chosen replies lost after Redis has run the script
     (`after` = True) or before it reaches Redis (False); `meanwhile` runs where the reply is lost."""
