@@ -216,14 +216,20 @@ def test_a_resumed_memory_buffer_job_redoes_the_uninterrupted_run(tmp_path, toy_
 
 
 def test_grpo_mode_runs_without_search_or_buffer(tmp_path, toy_cache):
-    job = _job(tmp_path, toy_cache, mode="grpo", iterations=1)
+    job = _job(tmp_path, toy_cache, mode="grpo", iterations=3, checkpoint_every=2)
     summary = run_training(job)
     assert summary["state"] == "succeeded"
     rows = _rows(Path(job.out_dir))
-    assert len(rows) == 1
+    assert len(rows) == 3
     for r in rows:
         assert r["searches"] == 0 and r["buffer_hits"] == 0 and r["buffer_size"] == 0
         assert r["responses"] == 3 * job.group.g  # G direct rollouts per sample
+        # this iteration's sampled tokens, not the run's so far: its responses are all it generated
+        assert r["tokens_generated"] == round(r["responses"] * r["response_length_mean"])
+    # every checkpoint_every iterations, and at the end whether or not that is a multiple
+    checkpoints = sorted(p.name for p in (Path(job.out_dir) / "checkpoints").glob("step_*"))
+    assert checkpoints == ["step_2", "step_3"]
+    assert json.loads((latest_checkpoint(Path(job.out_dir)) / "meta.json").read_text())["step"] == 3
 
 
 def test_a_budget_below_the_sft_responses_is_warned_about_and_the_job_still_runs(tmp_path, toy_cache, caplog):
