@@ -9,7 +9,7 @@ from hypothesis.extra import numpy as hnp
 from scipy.signal import savgol_filter
 
 from driving.metrics import pdm_score
-from driving.metrics.comfort import comfort_signals, savgol_matrix
+from driving.metrics.comfort import comfort_failures, comfort_signals, savgol_matrix
 from driving.metrics.pdms import simulate_in_scene
 from driving.metrics.scene_data import clear_cache, scene_arrays
 from driving.metrics.tracker import initial_steering, reference_states, simulate
@@ -35,6 +35,9 @@ def test_leaving_the_drivable_area_gives_dac_zero():
     r = pdm_score(poses, road_scene())
     assert r.dac == 0.0 and r.score == 0.0 and r.ep == 0.0
     assert r.nc == 1.0
+    edge = straight_poses(10.0)
+    edge[:, 1] = -1.2 * (T / 4) ** 2  # 1.2 m right by 4 s: only the right-hand corners leave the road
+    assert pdm_score(edge, road_scene()).dac == 0.0  # all four corners must stay inside
 
 
 def test_hitting_a_stopped_car_ahead_gives_nc_zero():
@@ -49,6 +52,9 @@ def test_hitting_a_cone_gives_nc_half_and_halves_progress():
     # EP = 40 m * NC / max(40 * 0.5, 40) = 0.5; the cone is ahead, so TTC = 0; comfortable.
     assert r.ep == pytest.approx(0.5, abs=2e-3) and r.ttc == 0.0 and r.comfort == 1.0
     assert r.score == pytest.approx(0.5 * weighted(0.5, 0, 1), abs=1e-3)
+    # EP divides the NC-weighted progress by the larger of it and the reference's: 20 / max(20, 30)
+    shorter = pdm_score(straight_poses(10.0), road_scene([cone], reference_progress=30.0))
+    assert shorter.nc == 0.5 and shorter.ep == pytest.approx(20.0 / 30.0, abs=3e-3)
 
 
 def test_rear_ended_while_stopped_is_not_at_fault():
@@ -72,6 +78,29 @@ def test_ep_below_5_m_is_zero_where_nc_times_dac_is_zero_as_navsims_scorer_gives
     assert r.ep == 0.0 and r.score == 0.0
     clear = pdm_score(straight_poses(1.0), road_scene(v0=1.0, reference_progress=2.0))  # the same drive, no car
     assert (clear.nc, clear.dac, clear.ep) == (1.0, 1.0, 1.0)  # 4 m and 2 m: both below 5 m
+
+
+def test_running_into_a_slower_car_ahead_is_at_fault():
+    # SPEC 2.2: at fault where the ego's front bumper hits the agent, which here is moving (3 m/s,
+    # 20 m ahead in the ego lane), so neither "stopped" nor "lateral" decides it.
+    r = pdm_score(straight_poses(10.0), road_scene([moving_agent("slow", 20.0, 0.0, 3.0)]))
+    assert r.touched == ("slow",) and r.nc == 0.0 and r.collided_with == "slow" and r.score == 0.0
+
+
+def test_a_stopped_ego_is_never_at_fault_and_takes_no_ttc():
+    # An oncoming car drives through a standing ego: not at fault (ego not moving, SPEC 2.2), and
+    # TTC is not evaluated below 0.005 m/s (docs/METRICS.md), so both stay 1.
+    scene = road_scene([moving_agent("onc", 30.0, 0.0, -10.0)], v0=0.0, reference_progress=0.0)
+    r = pdm_score(np.zeros((8, 3)), scene)
+    assert r.touched == ("onc",) and (r.nc, r.ttc) == (1.0, 1.0) and r.collided_with is None
+
+
+def test_in_lane_ttc_ignores_an_agent_that_is_not_ahead():
+    # An agent from the left lane, beside and slightly behind the ego's front, drifts in and touches
+    # it: not at fault (lateral, ego in its lane) and, the ego being inside its lane, not a TTC case
+    # either: only agents ahead (bearing under 30 degrees) count there (SPEC 2.2).
+    r = pdm_score(straight_poses(10.0), road_scene([moving_agent("side", -1.0, 3.6, 8.0, vy=-2.0)]))
+    assert r.touched == ("side",) and (r.nc, r.ttc) == (1.0, 1.0) and r.ttc_with is None
 
 
 def test_rear_ended_while_moving_is_not_at_fault():
@@ -193,6 +222,29 @@ def test_comfort_signals_equal_scipy_savgol():
 def test_savgol_matrices_equal_scipy(window, order, deriv):
     expected = savgol_filter(np.eye(41), window, order, deriv=deriv, delta=0.1, axis=0)
     np.testing.assert_allclose(savgol_matrix(window, order, deriv), expected, atol=1e-10)
+
+
+_t = 0.1 * np.arange(41)
+_0 = np.zeros(41)
+
+
+@pytest.mark.parametrize("lon, lat, heading, failures", [
+    (np.full(41, 2.39), _0, _0, ()), (np.full(41, 2.41), _0, _0, ("lon_accel",)),
+    (np.full(41, -4.04), _0, _0, ()), (np.full(41, -4.06), _0, _0, ("lon_accel",)),
+    (_0, np.full(41, 4.88), _0, ()), (_0, np.full(41, -4.90), _0, ("lat_accel",)),
+    ((_t - 2) ** 2 - 2, _0, _0, ()),  # longitudinal jerk up to 4.05
+    (1.05 * (_t - 2) ** 2 - 2, _0, _0, ("lon_jerk",)),  # up to 4.25, its acceleration within bounds
+    (_0, 2.0 * (_t - 2) ** 2, _0, ("lat_accel",)),  # jerk (of the magnitude) up to 8.10
+    (_0, 2.5 * (_t - 2) ** 2, _0, ("lat_accel", "jerk")),  # up to 10.1
+    (_0, _0, 0.94 * _t, ()), (_0, _0, 0.96 * _t, ("yaw_rate",)),
+    (_0, _0, 0.04 * np.sin(2 * np.pi * _t / 1.2), ()),  # yaw acceleration up to about 1.4
+    (_0, _0, 0.1 * np.sin(2 * np.pi * _t / 1.2), ("yaw_accel",)),  # up to 3.5, yaw rate 0.65
+])
+def test_each_comfort_bound_on_its_own(lon, lat, heading, failures):
+    """SPEC 2.2's six bounds, each met just inside and failed just outside with the others met:
+    (-4.05, 2.40) longitudinal, 4.89 lateral, 8.37 jerk, 4.13 longitudinal jerk, 0.95 yaw rate,
+    1.93 yaw acceleration."""
+    assert comfort_failures(lon, lat, heading) == failures
 
 
 def test_sharp_turn_is_uncomfortable_on_yaw_rate():
