@@ -227,6 +227,21 @@ def test_nan_guard_skips_non_finite_inputs():
     assert metrics["steps_taken"] == 1 and not same(weights(learner.policy), before)
 
 
+@pytest.mark.parametrize("which", ["old", "ref"])
+@pytest.mark.parametrize("bad", [math.inf, math.nan, -math.inf])
+def test_nan_guard_skips_a_non_finite_old_or_reference_log_prob(which, bad):
+    """A non-finite old or reference log-prob on a response token can leave the loss finite (+inf old
+    gives ratio 0) or fail later under another name; the step is refused as its inputs, untaken."""
+    learner = make_learner()
+    groups = groups_of()
+    given = {"old": learner.old_logprobs(groups), "ref": learner.ref_logprobs(groups)}
+    given[which][0][0, 0] = bad  # the first response's first token, always a response token
+    before = weights(learner.policy)
+    metrics = learner.update(groups, given["old"], given["ref"])
+    assert metrics["steps_skipped"] == 1 and metrics["skipped_nonfinite_inputs"] == 1
+    assert metrics["steps_taken"] == 0 and same(weights(learner.policy), before)
+
+
 def test_nan_guard_skips_infinite_gradient():
     learner = make_learner()
     first = next(learner.policy.parameters())
