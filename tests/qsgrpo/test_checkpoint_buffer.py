@@ -48,6 +48,21 @@ def test_resume_puts_back_exactly_the_entries_of_the_checkpoint(job):
     assert by_id(buffer) == {"a": saved[0], "b": saved[1]}
 
 
+def test_a_checkpoint_write_cut_by_a_crash_is_redone_over_its_leftovers(job):
+    """A crash while step 5 was written leaves `.tmp_step_5` (here with a stray file); the resumed
+    job writes step 5 again, which must replace the leftovers, not fail on them at every attempt.
+    An older complete step_5 is replaced too."""
+    root = Path(job.out_dir) / "checkpoints"
+    (root / ".tmp_step_5" / "policy").mkdir(parents=True)
+    (root / ".tmp_step_5" / "learner.pt").write_bytes(b"cut off")
+    (root / "step_5").mkdir()
+    (root / "step_5" / "stale").write_text("from an earlier run")
+    final = save_checkpoint(job.out_dir, 5, make_learner(), StubTokenizer(), buffer_entries=[entry("a", 2.2)])
+    assert final == root / "step_5" and latest_checkpoint(job.out_dir) == final
+    assert not (root / ".tmp_step_5").exists() and not (final / "stale").exists()
+    assert load_buffer_entries(final) == [entry("a", 2.2)]
+
+
 def test_an_empty_buffer_is_saved_as_empty_and_a_redis_job_saves_none(job):
     save_checkpoint(job.out_dir, 1, make_learner(), StubTokenizer(), buffer_entries=[])
     assert load_buffer_entries(latest_checkpoint(job.out_dir)) == []
