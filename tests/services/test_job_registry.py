@@ -108,7 +108,9 @@ def test_a_job_removed_while_its_driver_writes_gets_no_partial_record_and_the_li
     store = redis.Redis.from_url(redis_server)
     store.delete(f"{registry._prefix}:job:{removed.id}")
     for write in (lambda: registry.record_iteration(removed.id, 1, {"reward": 1.0}),
-                  lambda: registry.drop_steps_after(removed.id, 0)):
+                  lambda: registry.drop_steps_after(removed.id, 0),
+                  lambda: registry.update(removed.id, attempts=2),
+                  lambda: registry.request_cancel(removed.id)):
         with pytest.raises(JobNotFound):
             write()
     assert not store.exists(f"{registry._prefix}:job:{removed.id}")
