@@ -11,6 +11,28 @@ from driving import rewards
 from qsgrpo.config import JobConfig
 
 
+def test_the_defaults_are_the_specs_constants():
+    """Every constant the SPEC fixes is the default a job gets without setting it."""
+    c = JobConfig()
+    assert (c.search.k, c.search.b, c.search.d, c.search.c_puct, c.search.prior) == (6, 8, 5, 1.5, "geometric")  # SPEC 3
+    assert c.group.g == 8  # SPEC 5
+    assert (c.optim.clip_eps, c.optim.beta, c.optim.adv_eps) == (0.2, 0.001, 1e-4)  # SPEC 6
+    assert (c.optim.warmup_ratio, c.optim.max_grad_norm, c.optim.updates_per_iteration) == (0.03, 1.0, 1)
+    assert (c.data.samples_per_iteration, c.seed, c.mode) == (8, 42, "qs_grpo")
+    assert (c.data.l2_threshold, c.data.pdms_threshold) == (0.5, 0.80)  # SPEC 7
+
+
+@pytest.mark.parametrize("fields, loc", [
+    ({"group": {"g": 1}}, ("group", "g")),  # a group of one has advantage 0: nothing to compare
+    ({"optim": {"clip_eps": 1.0}}, ("optim", "clip_eps")),  # 1 - eps would be 0: no lower clip
+    ({"data": {"pdms_threshold": 1.5}}, ("data", "pdms_threshold")),  # PDMS is at most 1: every sample hard
+])
+def test_settings_that_would_train_on_nothing_true_are_refused(fields, loc):
+    with pytest.raises(ValidationError) as refused:
+        JobConfig.model_validate(fields)
+    assert [e["loc"] for e in refused.value.errors()] == [loc]
+
+
 @pytest.mark.parametrize("fields, expected", [
     ({}, 2.05),                                                # navsim by default
     ({"benchmark": "nuscenes"}, 1.8),
