@@ -39,6 +39,28 @@ def test_escapes_are_refused_with_the_field(tmp_path):
     assert [e["loc"] for e in errors] == [["body", "out_dir"]]
 
 
+def test_absolute_paths_are_resolved_before_they_are_confined(tmp_path):
+    """An absolute path that starts with the root but leaves it through `..` or a symlink is outside."""
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "escape").symlink_to(tmp_path)
+    for out_dir in (f"{root}/../out/x", f"{root}/escape/x"):
+        _, errors = confine_job_config(JobConfig(out_dir=out_dir), root, "x")
+        assert [(e["loc"], e["type"]) for e in errors] == [(["body", "out_dir"], "path_outside_data_root")], out_dir
+    inside, errors = confine_job_config(JobConfig(out_dir=f"{root}/runs/../b"), root, "x")
+    assert errors == [] and inside.out_dir == str(root / "b")
+
+
+def test_a_component_may_be_255_bytes_of_utf_8_and_no_more(tmp_path):
+    from services.paths import path_problem
+
+    assert path_problem("a" * 255) is None and path_problem("\u00e9" * 127 + "a") is None  # 255 bytes
+    for too_long in ("a" * 256, "\u00e9" * 128, "runs/" + "\u00e9" * 200 + "/x"):  # 256 and 400 bytes
+        assert path_problem(too_long)[0] == "path_too_long", too_long
+    _, errors = confine_job_config(JobConfig.model_validate({"policy": {"cache_dir": "\u00e9" * 200}}), tmp_path, "x")
+    assert [(e["loc"], e["type"]) for e in errors] == [(["body", "policy", "cache_dir"], "path_too_long")]
+
+
 def test_buffer_url_cannot_be_chosen_by_the_body(tmp_path):
     _, errors = confine_job_config(JobConfig.model_validate({"buffer": {"url": "redis://evil:1/0"}}), tmp_path, "x")
     assert [e["loc"] for e in errors] == [["body", "buffer", "url"]]
