@@ -254,6 +254,32 @@ def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypa
     assert built == [10, 20]
 
 
+@pytest.mark.parametrize("change, key", [
+    ({"mode": "grpo"}, "mode"), ({"seed": 7}, "seed"), ({"reward": "nuscenes"}, "reward"),
+    ({"policy": {"preset": "tiny"}}, "policy.preset"), ({"policy": {"cache_dir": "elsewhere"}}, "policy.cache_dir"),
+    ({"search": {"temperature": 0.7}}, "search.temperature"), ({"group": {"g": 4}}, "group.g"),
+    ({"buffer": {"backend": "redis", "url": "redis://127.0.0.1:1/0"}}, "buffer.backend"),
+    ({"buffer": {"hq_threshold": 1.6}}, "buffer.hq_threshold"), ({"optim": {"beta": 0.01}}, "optim.beta"),
+    ({"data": {"samples_per_iteration": 4}}, "data.samples_per_iteration"),
+])
+def test_a_resume_refuses_each_change_to_what_trains_naming_it(tmp_path, change, key):
+    """README: a resume may raise iterations, turn evaluation on or off or change placement (ray.*,
+    optim.device, buffer.url, buffer.namespace), and refuses, naming them, changes to anything that
+    trains: the mode, the policy, the search, the groups, the buffer's backend and threshold, ..."""
+    from qsgrpo.config import ConfigRefused, JobConfig
+    from qsgrpo.run import refuse_changed_resume
+
+    saved = tmp_path / "config.json"
+    saved.write_text(JobConfig().model_dump_json())
+    with pytest.raises(ConfigRefused) as refused:
+        refuse_changed_resume(JobConfig.model_validate(change), saved)
+    assert f"{key} was " in str(refused.value)
+    placement = {"iterations": 20, "evaluate": False, "optim": {"device": "cpu"},
+                 "ray": {"backend": "ray", "rollout_actors": 3},
+                 "buffer": {"url": "redis://127.0.0.1:2/0", "namespace": "other"}}
+    refuse_changed_resume(JobConfig.model_validate(placement), saved)  # all of these may change
+
+
 def test_the_saved_config_keeps_no_redis_password_and_still_resumes(tmp_path, monkeypatch):
     """A service job's driver puts the service's Redis URL, password included, into the job's
     buffer.url; config.json sits on the jobs volume, so it keeps the URL without the password
