@@ -123,6 +123,28 @@ def test_hard_rules_follow_spec_7():
         is_hard(ok, "carla")
 
 
+def test_a_record_holds_each_metric_under_its_name():
+    """score_response on a hand-made sample: a cone 25 m ahead, which the response drives into
+    (the expert passes it in the left lane), so every part differs from the others: PDMS parts NC
+    0.5, DAC 1, EP 0.5, TTC 0, C 1, and an open-loop collision at 2.5 s only (1 of 6 steps at 3 s)."""
+    from driving.metrics.openloop import open_loop
+    from driving.response import format_response
+    from policy.evaluate import score_response
+    from tests.driving.handmade import parked, road_scene, sample_for, straight_poses
+
+    cone = parked("cone", 25.0, 0.0, kind="static", length=0.5, width=0.5)
+    sample = sample_for(road_scene([cone]), straight_poses(10.0, y=3.5))
+    poses = straight_poses(10.0)
+    record = score_response(format_response(["Plan: keep lane."], "Keep lane.", poses), sample, "navsim")
+    pdm, loop = pdm_score(poses, sample.scene), open_loop(poses, sample)
+    assert (pdm.nc, pdm.dac, pdm.ttc, pdm.comfort) == (0.5, 1.0, 0.0, 1.0)  # the parts are told apart
+    assert {k: record[k] for k in ("nc", "dac", "ep", "ttc", "comfort", "pdms")} == {
+        "nc": pdm.nc, "dac": pdm.dac, "ep": pdm.ep, "ttc": pdm.ttc, "comfort": pdm.comfort, "pdms": pdm.score}
+    assert [record[f"l2_{h}s"] for h in (1, 2, 3)] == pytest.approx([3.5] * 3)
+    assert [record[f"col_{h}s"] for h in (1, 2, 3)] == pytest.approx([0.0, 0.0, 100 / 6])  # in percent
+    assert loop.collision[3] == pytest.approx(1 / 6)
+
+
 def test_summary_by_hand():
     base = {"col_1s": 0.0, "col_2s": 0.0, "col_3s": 50.0, "nc": 1.0, "dac": 1.0, "ep": 0.5, "ttc": 1.0,
             "comfort": 1.0}
