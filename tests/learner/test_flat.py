@@ -35,6 +35,19 @@ def test_parameters_become_aligned_views_of_one_zero_padded_buffer_per_dtype():
     assert offsets["lm_head.weight"] == offsets["model.embed_tokens.weight"]
 
 
+def test_many_small_tensors_of_one_flat_buffer_make_one_span_and_offsets_keep_the_alignment():
+    """The slack is per tensor: 20 Linear(5, 3) layers pad each of their 40 tensors (15 + 3 floats
+    to 16 + 16), 1.5 KB of gaps in all, under 512 bytes each: still one span (one buffer on the
+    wire), not 40. A span starts at a multiple of ALIGN_BYTES, so offsets keep the storage's alignment."""
+    stack = torch.nn.Sequential(*[torch.nn.Linear(5, 3) for _ in range(20)])
+    flatten_parameters_(stack)
+    [(span, offsets)] = shared_spans(stack.state_dict())
+    assert len(offsets) == 40 and span.numel() == 39 * 16 * 4 + 3 * 4  # up to the last bias's end
+    big = torch.arange(32, dtype=torch.float32)
+    [(_, offsets)] = shared_spans({"a": big[1:9], "b": big[9:17]})
+    assert offsets == {"a": 4, "b": 36}  # the span from byte 0, not from a's byte 4
+
+
 class UnflatLearner(Learner):
     flattens_parameters = False
 
