@@ -45,9 +45,26 @@ def test_a_missing_value_breaks_the_line_and_text_is_escaped():
     assert 'http-equiv="refresh"' not in page  # finished: no self-refresh
 
 
+def test_a_non_finite_value_breaks_the_line_like_a_missing_one():
+    for bad in (float("inf"), float("nan"), float("-inf")):
+        series = [{"step": 1, "kl_mean": 0.1}, {"step": 2, "kl_mean": bad}, {"step": 3, "kl_mean": 0.3}]
+        page = render_dashboard(_record(), series)
+        assert [len(run) for run in _polylines(page, "kl_mean")] == [1, 1] and "nan" not in page.split("<table")[0]
+        dots = re.findall(r'<circle data-series="kl_mean" cx="([^"]+)"', page)
+        assert dots == ["64.00", "624.00"], bad  # steps 1 and 3, each alone: dots, no line through step 2
+
+
+def test_the_table_shows_the_latest_step():
+    series = [{"step": s, "reward_mean": r} for s, r in ((1, 0.2), (2, 0.5), (3, 0.8))]
+    page = render_dashboard(_record(step=3, iterations=3), series)
+    assert "<td>step</td><td>3</td>" in page and "<td>reward_mean</td><td>0.8</td>" in page
+    assert "<td>reward_mean</td><td>0.2</td>" not in page
+
+
 def test_active_jobs_refresh_and_empty_series_render():
     page = render_dashboard(_record(state="running", step=0), [])
     assert 'http-equiv="refresh" content="5"' in page
+    assert 'http-equiv="refresh" content="5"' in render_dashboard(_record(state="queued", step=0), [])
     assert page.count("<svg") == 4 and page.count("no data yet") == 4
 
 
