@@ -40,3 +40,27 @@ def test_a_response_whose_eos_is_the_last_budgeted_token_ended_and_is_not_clippe
     groups = [Group("a", (1,), [other, cut], False, "grpo", "none")]
     assert group_metrics(groups, hq_threshold=2.05, max_tokens=6, eos_ids={eos, 7})["clip_ratio"] == 1 / 2
     assert group_metrics(groups, hq_threshold=2.05, max_tokens=6, eos_ids={eos})["clip_ratio"] == 1.0
+
+
+def test_counts_rates_and_the_search_cache_ratio_by_hand():
+    """frac_hq counts r >= delta_hq (SPEC 4), format_valid r > 0 (an invalid response scores exactly 0,
+    a valid one at least 0.2: SPEC 1), short groups, cache hits and top-up responses count groups and
+    responses, and the hit ratio is cached prefix tokens over prefix tokens requested (issue 6)."""
+    from actor.search import SearchStats
+
+    searched = SearchStats(simulations=3, nodes=5, generated_tokens=100, cached_prefix_tokens=30, prefix_tokens=40,
+                           early_stopped=True)
+    groups = [Group("a", (1,), [_member(2.05), _member(0.0), _member(0.2)], True, "no_cache", "stored",
+                    buffer_written=True, topup_rounds=1, topup_responses=2, search=searched),
+              Group("b", (1,), [_member(1.2), _member(0.0)], False, "cache", "kept"),
+              Group("c", (1,), [_member(2.1)], False, "cache", "replaced", buffer_written=True)]
+    out = group_metrics(groups, hq_threshold=2.05)
+    assert out["frac_hq"] == 2 / 6 and out["frac_groups_hq"] == 2 / 3  # 2.05 counts
+    assert out["format_valid"] == 4 / 6
+    assert (out["short_groups"], out["buffer_hits"], out["buffer_writes"], out["buffer_replaced"]) == (1, 2, 2, 1)
+    assert (out["topup_responses"], out["searches"], out["search_early_stops"]) == (2, 1, 1.0)
+    assert (out["search_simulations"], out["search_nodes"], out["search_generated_tokens"]) == (3.0, 5.0, 100.0)
+    assert out["search_cache_hit_ratio"] == 30 / 40
+    assert group_metrics(groups[1:], hq_threshold=2.05)["search_cache_hit_ratio"] == 0.0  # no search: 0, not 0/0
+    grpo = group_metrics([Group("d", (1,), [_member(0.5)], False, "grpo", "none")], hq_threshold=2.05)
+    assert (grpo["buffer_hits"], grpo["searches"], grpo["short_groups"]) == (0, 0, 0)
