@@ -21,6 +21,12 @@ from bench.common import (Run, Stopwatch, TimedEngine, check_payload, cpu_label,
 def test_ratio_handles_missing_and_zero():
     assert ratio(3.0, 4.0) == 0.75
     assert ratio(1.0, 0.0) is None and ratio(None, 2.0) is None and ratio(2.0, None) is None
+    assert ratio(1.0, -2.0) is None and ratio(1.0, float("nan")) is None  # a denominator not > 0
+
+
+def test_a_value_at_its_threshold_meets_the_target():
+    assert target("x", 0.8, 0.8)["met"] is True and target("x", 0.79, 0.8)["met"] is False  # ">= 0.8"
+    assert target("t", 2.0, 2.0, higher_is_better=False)["met"] is True and target("x", None, 0.8)["met"] is None
 
 
 def test_percentiles_match_linear_interpolation_by_hand():
@@ -453,6 +459,15 @@ def test_method_row_and_beyond_spread():
     assert report.beyond_spread(a, b) is True and report.beyond_spread(b, a) is False
     assert report.beyond_spread({"mean": 0.85, "std": 0.1}, b) is False  # 0.15 < 0.2
     assert report.beyond_spread({"mean": None, "std": None}, b) is None
+    assert report.beyond_spread({"mean": 1.0, "std": 0.25}, {"mean": 0.5, "std": 0.25}) is False  # equal: not beyond
+
+
+def test_the_verdicts_say_which_run_beats_which():
+    cell = lambda mean, std=0.0: {"reward_mean": {"mean": mean, "std": std}}  # noqa: E731
+    agg = {"held_out_hard": {"grpo": cell(0.5), "qs": cell(0.9), "SFT": cell(0.6)}}
+    qs_vs_grpo, grpo_vs_sft, qs_vs_sft = report.verdicts(agg, ["grpo", "qs"])
+    assert qs_vs_grpo.startswith("- qs vs grpo, held-out hard reward: 0.900 vs 0.500") and qs_vs_grpo.endswith("**yes**")
+    assert qs_vs_sft.endswith("**yes**") and grpo_vs_sft.endswith("**no**")  # grpo is below SFT here
 
 
 def test_the_block_names_the_cpu_where_the_record_has_it():
@@ -576,6 +591,11 @@ def test_the_learner_row_shows_scoring_within_the_rollout(tmp_path):
     text = report.render_benches(tmp_path)
     assert ("10.0 s/iteration: rollout 70% (scoring 15%), ref_logprobs 5%, forward_backward 20%, optimizer 2%, "
             "weight_push 2%; bare fwd+bwd 100 tok/s") in text
+    # like for like: the bare pass with each prompt once takes 2 s, the learner's two passes 1 + 3 s
+    sbs.update(bare_prompt_once_s=2.0, bare_prompt_once_tokens_per_s=50.0, logprobs_s=1.0, update_s=3.0)
+    write_json(tmp_path / "learner.json", Run("learner", {}).payload({"steady_mean": steady, "side_by_side": sbs}))
+    assert "50 with each prompt once, against which the learner's ref log-probs + update is 0.500" in \
+        report.render_benches(tmp_path)
 
 
 def test_scoring_report_and_hard_rule_text():
@@ -604,6 +624,8 @@ def test_per_seed_table_pairs_runs_by_seed():
     runs[3]["curve"] = [[4, 0.79, 1.0]]  # now both seeds paired: +0.05 and -0.01
     last = report.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])[-1]
     assert last == f"| mean ± std | 0.750 ± 0.071 | 0.770 ± 0.028 | +0.020 ± {math.sqrt(0.0018):.3f} (ahead in 1 of 2) |"
+    runs[3]["curve"] = [[4, 0.80, 1.0]]  # a tie is not ahead
+    assert report.per_seed_table({"runs": runs}, ["grpo", "qs_grpo"])[-1].endswith("(ahead in 1 of 2) |")
 
 
 def test_importing_the_benches_leaves_the_thread_environment_alone():
