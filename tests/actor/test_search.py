@@ -203,11 +203,13 @@ def test_the_jobs_search_settings_reach_the_workers_search(tiny_tokenizer):
     job = JobConfig.model_validate({"search": {"k": 3, "b": 5, "d": 4, "c_puct": 0.5, "prior": "sequence",
                                                "expansion": "every_unit", "temperature": 0.7, "top_p": 0.9,
                                                "max_tokens": 100},
-                                    "group": {"g": 6}, "buffer": {"hq_threshold": 1.6}})
-    c = RolloutWorker(None, None, tiny_tokenizer, job).search_config
+                                    "group": {"g": 6, "topup_rounds": 2}, "buffer": {"hq_threshold": 1.6}})
+    worker = RolloutWorker(None, None, tiny_tokenizer, job)
+    c = worker.search_config
     assert (c.k, c.b, c.d, c.c_puct, c.prior, c.expansion, c.temperature, c.top_p, c.max_tokens, c.g, c.hq_threshold) == (
         3, 5, 4, 0.5, "sequence", "every_unit", 0.7, 0.9, 100, 6, 1.6)
     assert c.close_step_id == tiny_tokenizer.convert_tokens_to_ids("</think_step>")
+    assert (worker.group_config.rollouts, worker.group_config.topup_rounds) == (6, 2)  # G, the job's top-up bound
     assert JobConfig().search.expansion == "first_unit"  # SPEC 3 unless a job opts in
 
 
@@ -236,6 +238,36 @@ def test_a_text_policys_rollouts_send_no_frames_as_its_evaluation_does():
     [group], _ = RolloutWorker(engine, None, tokenizer, job).rollout([sample], engine.version)
     assert [r.images for call in engine.sample_calls for r in call] == [()]
     assert len(group.members) == 2 and tuple(group.images) == ()
+
+
+def test_a_worker_rolls_out_only_its_engines_version_and_a_failing_reward_scores_0_and_is_counted():
+    """SPEC 6: rollouts come from pi_old, the version the engine holds; a newer or older one is
+    refused. A reward that raises scores the response 0 and is counted, per call (worker docstring)."""
+    from actor.worker import RolloutWorker, StaleVersionError
+    from driving.prompts import render_prompt
+    from driving.scenes import generate_samples
+    from policy.prompting import encode_prompt
+    from policy.tokenizer import to_transformers, train_tokenizer
+    from qsgrpo.config import JobConfig
+
+    [sample] = generate_samples(1, 0, split="train")
+    tokenizer = to_transformers(train_tokenizer([render_prompt(sample)] * 3, vocab_size=400))
+    prompt = tuple(encode_prompt(tokenizer, sample))
+    engine = ScriptedEngine({prompt: [s(terminal(50))] * 4}, version=5)
+    worker = RolloutWorker(engine, None, tokenizer, JobConfig.model_validate({"mode": "grpo", "group": {"g": 2}}))
+    for other in (4, 6):
+        with pytest.raises(StaleVersionError):
+            worker.rollout([sample], other)
+    assert engine.sample_calls == []
+
+    def broken(text, sample):
+        raise ZeroDivisionError("a reward bug")
+
+    worker._reward = broken
+    for _ in range(2):  # the count is this call's, not the worker's so far
+        [group], stats = worker.rollout([sample], 5)
+        assert [m.reward for m in group.members] == [0.0, 0.0] and stats["reward_errors"] == 2
+    assert worker.reward_errors == 4
 
 
 def test_a_qs_grpo_worker_refuses_a_tokenizer_without_the_step_tag():
