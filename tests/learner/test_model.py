@@ -168,6 +168,10 @@ def test_group_logprobs_refuse_a_rope_rescaled_by_the_length_of_each_call():
     fixed = llama(rope_parameters={"rope_type": "llama3", "factor": 8.0, "rope_theta": 10000.0, "low_freq_factor": 1.0,
                                    "high_freq_factor": 4.0, "original_max_position_embeddings": 8})
     assert shares_prompts(llama()) and shares_prompts(fixed) and not shares_prompts(dynamic)
+    from types import SimpleNamespace  # config stand-ins: only their RoPE settings are read
+    assert not shares_prompts(SimpleNamespace(rope_parameters={"rope_type": "longrope"}))  # switches by length too
+    vlm = SimpleNamespace(text_config=SimpleNamespace(rope_scaling={"type": "dynamic"}))  # a VLM's text model's
+    assert not shares_prompts(vlm) and shares_prompts(SimpleNamespace(text_config=SimpleNamespace()))
     with pytest.raises(ValueError, match="dynamic"):
         group_logprobs(LlamaForCausalLM(dynamic).eval(), collate_group([1, 2], [[3]], PAD))
 
