@@ -59,9 +59,22 @@ def test_round_trip_through_json(samples):
     (lambda d: d["expert"].pop(), "expert"),
     (lambda d: d["scene"].pop("route"), "scene.route"),
     (lambda d: d["scene"]["drivable_area"][0][1].__setitem__(0, float("nan")), "scene.drivable_area[0][1]"),
+    # every rule of driving/schema.py, each broken alone (a mutation sweep found none of these tested)
+    (lambda d: d["scene"]["agents"][0].update(length=0.0), "scene.agents[0].length"),
+    (lambda d: d["scene"]["agents"][0].update(width=True), "scene.agents[0].width"),
+    (lambda d: d["scene"]["agents"][0].update(type="animal"), "scene.agents[0].type"),
+    (lambda d: d["scene"]["traffic_lights"][0]["states"].append("red"), "scene.traffic_lights[0].states"),
+    (lambda d: d["scene"]["traffic_lights"][0]["states"].__setitem__(0, "blue"), "scene.traffic_lights[0].states[0]"),
+    (lambda d: d["scene"]["lanes"][0].update(polygon=d["scene"]["lanes"][0]["polygon"][:2]), "scene.lanes[0].polygon"),
+    (lambda d: d["scene"].update(drivable_area=[]), "scene.drivable_area"),
+    (lambda d: d["scene"].update(route=d["scene"]["route"][:1]), "scene.route"),
+    (lambda d: d.update(schema_version=0), "schema_version"),
+    (lambda d: d["input"].update(history=d["input"]["history"][:2]), "input.history"),
+    (lambda d: d["input"].update(frames=[1]), "input.frames[0]"),
+    (lambda d: d.update(meta=[]), "meta"),
 ])
 def test_corrupted_sample_names_the_field(samples, corrupt, field):
-    d = next(s for s in samples if s.scene.agents).to_dict()
+    d = next(s for s in samples if s.scene.agents and s.scene.traffic_lights).to_dict()
     corrupt(d)
     with pytest.raises(SchemaError) as err:
         Sample.from_dict(d)
