@@ -29,6 +29,28 @@ def test_write_then_load_round_trips(tmp_path, samples):
     assert len(load_jsonl(path)) == 14
 
 
+def test_a_write_replaces_the_file_unless_it_appends_and_blank_lines_are_skipped(tmp_path, samples):
+    path = tmp_path / "s.jsonl"
+    write_jsonl(path, samples)
+    assert write_jsonl(path, samples[:3]) == 3 and load_jsonl(path) == samples[:3]  # append=False overwrites
+    lines = path.read_text().splitlines()
+    path.write_text(lines[0] + "\n\n   \n" + lines[1] + "\n")
+    assert [s.sample_id for s in load_jsonl(path)] == [samples[0].sample_id, samples[1].sample_id]
+
+
+def test_splits_are_written_in_chunks_that_continue_the_stream(tmp_path, monkeypatch):
+    import driving.datasets as datasets
+    from driving.schema import SCHEMA_VERSION
+
+    monkeypatch.setattr(datasets, "CHUNK", 7)  # 20 samples: chunks of 7, 7 and 6
+    paths = datasets.write_splits(tmp_path, 20, 2, 1, seed=5)
+    assert load_jsonl(paths["train"]) == generate_samples(20, 5, split="train")
+    assert [len(load_jsonl(paths[k])) for k in ("val", "test")] == [2, 1]
+    manifest = json.loads(paths["manifest"].read_text())
+    assert manifest == {"schema_version": SCHEMA_VERSION, "generator": "driving.scenes", "seed": 5,
+                        "counts": {"train": 20, "val": 2, "test": 1}}
+
+
 def test_iter_streams_and_reports_the_bad_line_and_field(tmp_path, samples):
     path = tmp_path / "bad.jsonl"
     write_jsonl(path, samples[:3])
