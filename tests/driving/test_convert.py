@@ -70,6 +70,16 @@ def test_global_record_converts_back_to_the_sample(samples):
             np.testing.assert_allclose(p, q, atol=1e-6)
         assert [t.states for t in got.scene.traffic_lights] == [t.states for t in s.scene.traffic_lights]
         assert got.scene.reference_progress == s.scene.reference_progress
+        # every other part too: lanes and stop lines into the ego frame, the ego's motion, sizes, limit
+        for a, b in zip(got.scene.lanes, s.scene.lanes, strict=True):
+            np.testing.assert_allclose(a.polygon, b.polygon, atol=1e-6)
+            np.testing.assert_allclose(a.centerline, b.centerline, atol=1e-6)
+        for a, b in zip(got.scene.traffic_lights, s.scene.traffic_lights, strict=True):
+            np.testing.assert_allclose(a.stop_line, b.stop_line, atol=1e-6)
+        np.testing.assert_allclose(got.input.velocity, s.input.velocity, atol=1e-9)
+        np.testing.assert_allclose(got.input.acceleration, s.input.acceleration, atol=1e-9)
+        assert [(a.length, a.width) for a in got.scene.agents] == [(b.length, b.width) for b in s.scene.agents]
+        assert got.scene.speed_limit == s.scene.speed_limit
 
 
 def test_missing_reference_progress_is_computed_by_the_reference_planner(samples):
@@ -95,6 +105,13 @@ def test_commands_one_hot_and_from_the_future(samples):
     assert command_from_future(straight) == "Go Straight"
     assert command_from_future(left) == "Turn Left" and command_from_future(right) == "Turn Right"
     assert command_from_future(left * [1, 0.7, 1]) == "Go Straight"  # about 1.8 m < 2 m at 20 m
+    at_two = [[18, 0, 0], [18, 2, 0], [20, 2, 0], [25, 2, 0], [30, 2, 0], [35, 2, 0], [40, 2, 0], [45, 2, 0]]
+    assert command_from_future(np.asarray(at_two, float)) == "Turn Left"  # 2 m exactly 20 m along: ">= 2 m"
+    late = np.stack([10 * t, np.where(10 * t > 20, 3.0 * (10 * t - 20) / 20, 0.0), np.zeros(8)], axis=-1)
+    assert command_from_future(late) == "Go Straight"  # straight for its first 20 m, 3 m left only at 40 m
+    with pytest.raises(SchemaError) as err:  # a one-hot is [left, straight, right, ...]
+        converter.convert(_record(s, command=[1, 0]))
+    assert err.value.field == "command"
     record = _record(s)
     del record["command"]
     assert converter.convert(record).input.nav_command == command_from_future(np.asarray(s.expert))
