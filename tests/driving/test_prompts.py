@@ -85,3 +85,43 @@ def test_route_shape_of_an_arc():
     assert shape["bend_x"] == pytest.approx(10 + radius * math.sin(math.radians(3)), abs=1.0)
     straight = route_shape([[-5.0, 0.0], [80.0, 0.0]])
     assert straight["angle"] == 0.0 and straight["bend_x"] is None
+
+
+def _agents_listed(sample, agents) -> list[str]:
+    text = render_prompt(dataclasses.replace(sample, scene=dataclasses.replace(sample.scene, agents=agents)))
+    line = next(part for part in text.split("\n") if part.startswith("Agents:"))
+    return re.findall(r"\((-?[\d.]+),(-?[\d.]+)\) v", line)
+
+
+def test_agents_listed_are_the_six_first_of_the_box_road_users_first_then_by_distance(samples):
+    """DATA.md: up to six agents within x in [-12, 90] m and |y| <= 20 m, road users on or heading
+    onto the road first, then by distance."""
+    from tests.driving.handmade import moving_agent, parked
+
+    base = samples[0]
+    nine = [parked(f"c{i}", 10.0 * i, 0.0) for i in range(9, 0, -1)]
+    assert _agents_listed(base, nine) == [(f"{10.0 * i:.1f}", "0.0") for i in range(1, 7)]
+    edges = [parked("behind", -13.0, 0.0), parked("far", 91.0, 0.0), parked("wide", 5.0, 21.0),
+             parked("in", -11.0, 0.0)]
+    assert _agents_listed(base, edges) == [("-11.0", "0.0")]
+    roadside = [parked("cone", 10.0, 15.0, kind="static"), parked("car", 60.0, 0.0)]
+    assert _agents_listed(base, roadside) == [("60.0", "0.0"), ("10.0", "15.0")]  # the road user first
+    merging = [moving_agent("away", 30.0, -8.0, 0.0, vy=-1.0), moving_agent("onto", 30.0, 8.0, 0.0, vy=-1.0)]
+    assert _agents_listed(base, merging) == [("30.0", "8.0"), ("30.0", "-8.0")]  # heading onto the road first
+
+
+def test_the_prompt_gives_acceleration_as_x_then_y_the_crosswalk_extent_and_a_near_lane_only(samples):
+    s = samples[0]
+    moved = dataclasses.replace(s, input=dataclasses.replace(s.input, acceleration=[1.5, -0.5]))
+    assert "accel (1.5,-0.5) m/s2." in render_prompt(moved)
+    walk = next(w for w in samples if w.meta["crosswalks"])
+    xs = np.asarray(walk.meta["crosswalks"][0])[:, 0]
+    assert f"Crosswalk: x={xs.min():.1f}-{xs.max():.1f}." in render_prompt(walk)
+    assert xs.max() > xs.min()
+    from driving.schema import Lane
+
+    far = Lane("far", [[-50, 2.0], [150, 2.0], [150, 5.0], [-50, 5.0]], [[-50, 3.5], [150, 3.5]])
+    near = Lane("near", [[-50, -1.0], [150, -1.0], [150, 3.0], [-50, 3.0]], [[-50, 1.0], [150, 1.0]])
+    only = lambda lanes: render_prompt(dataclasses.replace(s, scene=dataclasses.replace(s.scene, lanes=lanes)))  # noqa: E731
+    assert "lane centre" not in only([far])  # 3.5 m away: not the ego's lane (within 2.5 m)
+    assert "lane centre y=1.0" in only([far, near])
