@@ -44,6 +44,17 @@ def test_saved_files_and_special_tokens(tokenizer, tmp_path):
     ids = special_ids(tokenizer)
     assert (ids["pad"], ids["bos"], ids["eos"], ids["response"]) == (0, 1, 2, 3)
     assert (tokenizer.bos_token, tokenizer.eos_token, tokenizer.pad_token) == (BOS, EOS, PAD)
+    assert json.loads((tmp_path / "special_tokens_map.json").read_text()) == {  # what older loaders read
+        "bos_token": BOS, "eos_token": EOS, "pad_token": PAD, "additional_special_tokens": [RESPONSE_START]}
+
+
+def test_a_tokenizer_missing_any_one_special_token_is_refused():
+    from types import SimpleNamespace  # a tokenizer's lookup alone: the rest is not read
+
+    for missing in (BOS, EOS, PAD, RESPONSE_START):
+        lookup = SimpleNamespace(unk_token_id=99, convert_tokens_to_ids=lambda t, m=missing: 99 if t == m else 5)
+        with pytest.raises(ValueError, match="lacks the toy policy's special tokens"):
+            special_ids(lookup)
 
 
 def test_tags_are_single_tokens_that_decode_as_text(tokenizer):
