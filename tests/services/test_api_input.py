@@ -178,9 +178,16 @@ def test_oversized_bodies_are_413_before_parsing(live):
                                headers={"Content-Type": "application/json"})  # chunked: no Content-Length
         just_under = client.post("/jobs", content=(json.dumps({"iterations": 0}) + " " * 100).encode(),
                                  headers={"Content-Type": "application/json"})
+        body = json.dumps({"iterations": 0}).encode()
+        at_limit, over = body + b" " * (limit - len(body)), body + b" " * (limit + 1 - len(body))
+        sized = {(n, kind): client.post("/jobs", content=content, headers={"Content-Type": "application/json"}).status_code
+                 for n, b in (("at", at_limit), ("over", over))
+                 for kind, content in (("declared", b), ("chunked", iter([b[:1000], b[1000:]])))}
     assert declared.status_code == 413 and "16384" in declared.json()["detail"]
     assert streamed.status_code == 413
     assert just_under.status_code == 422  # the limit is the limit, not less
+    # a body of exactly the limit is parsed (422 for its iterations), one byte more is 413, either way it comes
+    assert sized == {("at", "declared"): 422, ("at", "chunked"): 422, ("over", "declared"): 413, ("over", "chunked"): 413}
 
 
 def _routes(live) -> list[tuple[str, str]]:
@@ -227,6 +234,7 @@ def test_only_readiness_asks_redis_so_a_redis_outage_does_not_fail_liveness(api_
             server.kill()
             try:
                 down, alive, jobs = client.get("/healthz"), client.get("/livez"), client.get("/jobs")
+                listed = client.get("/jobs", headers={"Authorization": f"Bearer {api.token}"})
             finally:
                 server.start()
             back = client.get("/healthz")
@@ -236,12 +244,27 @@ def test_only_readiness_asks_redis_so_a_redis_outage_does_not_fail_liveness(api_
     assert down.status_code == 503 and down.json() == {"status": "degraded", "redis": False}
     assert alive.status_code == 200 and alive.json() == {"status": "ok"}
     assert jobs.status_code == 401  # no token: the outage opens nothing
+    assert listed.status_code == 503 and "job registry unavailable" in listed.json()["detail"]  # after its retries
     assert back.status_code == 200 and back.json() == {"status": "ok", "redis": True}
 
 
 def test_unauthenticated_malformed_body_gets_401_not_422(live):
     with live.client(token=None) as client:
         assert client.post("/jobs", json={"iterations": 0}).status_code == 401
+    with live.client(token="wrong-" + live.token) as client:  # a Bearer token, not the API's
+        assert client.post("/jobs", content=b'{"iterations": ', headers={"Content-Type": "application/json"}).status_code == 401
+        assert client.post("/jobs", json=[1, 2]).status_code == 401
+
+
+def test_an_error_echoes_non_finite_numbers_as_text_and_cuts_long_inputs(live):
+    from services.app import MAX_ECHO_CHARS
+
+    with live.client() as client:
+        nan = client.post("/jobs", content=b'{"iterations": NaN}', headers={"Content-Type": "application/json"})
+        long = client.post("/jobs", json={"name": "a b" * 1000})
+    assert [(e["loc"], e["input"]) for e in _errors(nan)] == [(["body", "iterations"], "nan")]
+    [error] = _errors(long)
+    assert error["loc"] == ["body", "name"] and error["input"] == ("a b" * 1000)[:MAX_ECHO_CHARS] + "..."
 
 
 def test_unreachable_ray_cluster_is_503_and_the_job_is_recorded_failed(live):
