@@ -144,10 +144,16 @@ def test_a_benchs_bad_override_is_one_error_line(tmp_path):
 
 def test_a_text_field_takes_any_text_as_written(tmp_path):
     """Text YAML cannot read plainly (`@`, `%`, a backquote, `!`, two `: `) was refused as "not a value"."""
-    values = ["@runs/x", "%runs", "`x`", "!x", "runs/a: b: c"]
+    values = ["@runs/x", "%runs", "`x`", "!x", "runs/a: b: c", "'abc", 'x"']  # one quote is no quoting
     for value in values:
         done = qsgrpo_config("--set", f"out_dir={value}", cwd=tmp_path)
         assert done.returncode == 0 and f'"out_dir": {json.dumps(value)}' in done.stdout, (value, done.stderr)
+
+
+def test_an_argument_the_command_does_not_take_is_refused():
+    """`qsgrpo train --resum` must not start a fresh run: usage error, exit 2, nothing run."""
+    done = qsgrpo_config("--bogus", cwd=ROOT)
+    assert done.returncode == 2 and "--bogus" in done.stderr and done.stdout == ""
 
 
 @pytest.mark.parametrize("yaml_text, expected", [

@@ -59,8 +59,9 @@ def test_dumps_writes_non_finite_numbers_as_null_and_keeps_the_rest(value):
     import numpy as np
     import torch
 
-    data = {"a": value, "b": [1.5, value, np.float32(2.5)], "c": {"d": torch.tensor(3.0), "e": "text"}, 4: (1, 2)}
+    data = {"a": value, "b": [1.5, value, np.float32(2.5)], "c": {"d": torch.tensor(3.0), "e": "text"},
+            4: (1, value, np.int64(2))}
     assert _strict(jsondata.dumps(data)) == {"a": None, "b": [1.5, None, 2.5], "c": {"d": 3.0, "e": "text"},
-                                             "4": [1, 2]}
+                                             "4": [1, None, 2]}  # a tuple's items are converted as a list's
     with pytest.raises(ValueError):
         json.dumps(value, allow_nan=False)  # what the plain call would refuse, so the mapping is what helps
