@@ -342,9 +342,11 @@ def test_subprocess_launcher_runs_and_cancels_jobs_without_ray(api_factory):
         assert client.post(f"/jobs/{long_id}/cancel").status_code == 200
         cancelled = local.wait_for_state(client, long_id, {"cancelled", "failed", "succeeded"}, timeout_s=30)
         series = client.get(f"/jobs/{done_id}/metrics").json()["series"]
+        conflict = client.post(f"/jobs/{done_id}/cancel")  # a finished job: a state conflict, 409
     assert done["state"] == "succeeded", done["error"]
     assert [e["step"] for e in series] == [1, 2, 3] and done["submission_id"] == f"qsgrpo-no-ray-{done_id}-1"
     assert cancelled["state"] == "cancelled" and cancelled["step"] < 500
+    assert conflict.status_code == 409, conflict.text
     assert (local.data_root / "logs" / f"{done['submission_id']}.log").exists()
     for pid in (done["driver_pid"], cancelled["driver_pid"]):  # reaped, not left as zombies of the API
         deadline = time.monotonic() + 10
