@@ -213,11 +213,10 @@ def test_the_jobs_search_settings_reach_the_workers_search(tiny_tokenizer):
     assert JobConfig().search.expansion == "first_unit"  # SPEC 3 unless a job opts in
 
 
-def test_a_text_policys_rollouts_send_no_frames_as_its_evaluation_does():
-    """Converted real data carries frame paths (SPEC 0: V is empty only for text-only policies). A
-    text policy's prompt (`encode_prompt`) names them in its text and has no image placeholders, so
-    its requests carry no images: before, rollouts sent them and vLLM's text-only engine refused
-    them, failing the job at its first rollout after its evaluation had run on the same samples."""
+def _grpo_worker_on_one_sample(script_for_prompt, frames=(), version=0):
+    """A grpo RolloutWorker (G = 2) on a scripted engine, for one generated train sample with
+    `frames`, with a tokenizer trained on its prompt: (worker, engine, sample, prompt ids, tokenizer).
+    `script_for_prompt` is the queue of completions the engine answers that prompt with."""
     import dataclasses
 
     from actor.worker import RolloutWorker
@@ -228,14 +227,23 @@ def test_a_text_policys_rollouts_send_no_frames_as_its_evaluation_does():
     from qsgrpo.config import JobConfig
 
     [sample] = generate_samples(1, 0, split="train")
-    frames = [f"/data/cam_front_{i}.jpg" for i in range(4)]
-    sample = dataclasses.replace(sample, input=dataclasses.replace(sample.input, frames=frames))
+    sample = dataclasses.replace(sample, input=dataclasses.replace(sample.input, frames=list(frames)))
     tokenizer = to_transformers(train_tokenizer([render_prompt(sample)] * 3, vocab_size=400))
     prompt = tuple(encode_prompt(tokenizer, sample))
-    assert all(tokenizer.decode(prompt).count(f) == 1 for f in frames)  # the text names each frame
-    engine = ScriptedEngine({prompt: [s(terminal(50))] * 2})
+    engine = ScriptedEngine({prompt: script_for_prompt}, version=version)
     job = JobConfig.model_validate({"mode": "grpo", "group": {"g": 2}})
-    [group], _ = RolloutWorker(engine, None, tokenizer, job).rollout([sample], engine.version)
+    return RolloutWorker(engine, None, tokenizer, job), engine, sample, prompt, tokenizer
+
+
+def test_a_text_policys_rollouts_send_no_frames_as_its_evaluation_does():
+    """Converted real data carries frame paths (SPEC 0: V is empty only for text-only policies). A
+    text policy's prompt (`encode_prompt`) names them in its text and has no image placeholders, so
+    its requests carry no images: before, rollouts sent them and vLLM's text-only engine refused
+    them, failing the job at its first rollout after its evaluation had run on the same samples."""
+    frames = [f"/data/cam_front_{i}.jpg" for i in range(4)]
+    worker, engine, sample, prompt, tokenizer = _grpo_worker_on_one_sample([s(terminal(50))] * 2, frames)
+    assert all(tokenizer.decode(prompt).count(f) == 1 for f in frames)  # the text names each frame
+    [group], _ = worker.rollout([sample], engine.version)
     assert [r.images for call in engine.sample_calls for r in call] == [()]
     assert len(group.members) == 2 and tuple(group.images) == ()
 
@@ -243,18 +251,9 @@ def test_a_text_policys_rollouts_send_no_frames_as_its_evaluation_does():
 def test_a_worker_rolls_out_only_its_engines_version_and_a_failing_reward_scores_0_and_is_counted():
     """SPEC 6: rollouts come from pi_old, the version the engine holds; a newer or older one is
     refused. A reward that raises scores the response 0 and is counted, per call (worker docstring)."""
-    from actor.worker import RolloutWorker, StaleVersionError
-    from driving.prompts import render_prompt
-    from driving.scenes import generate_samples
-    from policy.prompting import encode_prompt
-    from policy.tokenizer import to_transformers, train_tokenizer
-    from qsgrpo.config import JobConfig
+    from actor.worker import StaleVersionError
 
-    [sample] = generate_samples(1, 0, split="train")
-    tokenizer = to_transformers(train_tokenizer([render_prompt(sample)] * 3, vocab_size=400))
-    prompt = tuple(encode_prompt(tokenizer, sample))
-    engine = ScriptedEngine({prompt: [s(terminal(50))] * 4}, version=5)
-    worker = RolloutWorker(engine, None, tokenizer, JobConfig.model_validate({"mode": "grpo", "group": {"g": 2}}))
+    worker, engine, sample, _, _ = _grpo_worker_on_one_sample([s(terminal(50))] * 4, version=5)
     for other in (4, 6):
         with pytest.raises(StaleVersionError):
             worker.rollout([sample], other)
