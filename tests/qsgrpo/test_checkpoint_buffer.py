@@ -274,6 +274,14 @@ def test_a_resume_refuses_each_change_to_what_trains_naming_it(tmp_path, change,
     with pytest.raises(ConfigRefused) as refused:
         refuse_changed_resume(JobConfig.model_validate(change), saved)
     assert f"{key} was " in str(refused.value)
+
+
+def test_a_resume_takes_every_documented_placement_change_at_once(tmp_path):
+    from qsgrpo.config import JobConfig
+    from qsgrpo.run import refuse_changed_resume
+
+    saved = tmp_path / "config.json"
+    saved.write_text(JobConfig().model_dump_json())
     placement = {"iterations": 20, "evaluate": False, "optim": {"device": "cpu"},
                  "ray": {"backend": "ray", "rollout_actors": 3},
                  "buffer": {"url": "redis://127.0.0.1:2/0", "namespace": "other"}}
