@@ -4,9 +4,9 @@ It is a fake of a *different* component: these tests are about the control plane
 Ray job submission, driver), so they need a loop with the same contract whose timing and metrics
 are known exactly. Contract kept: `run_training(config, *, resume, on_iteration, should_stop, on_resume)`;
 should_stop() is checked between iterations (cancel returns {"state": "cancelled"}); a checkpoint
-(`checkpoint.json`, the last completed step) is written into `config.out_dir` every iteration, after its
-on_iteration as in the real loop, and
-`resume=True` continues after it, calling `on_resume(step)` first. Iteration time: FAKE_TRAINING_ITER_S seconds (default 0.2).
+(`checkpoint.json`, the last completed step) is written into `config.out_dir` every iteration, after
+its on_iteration as in the real loop, and `resume=True` continues after it, calling `on_resume(step)`
+first. Iteration time: FAKE_TRAINING_ITER_S seconds (default 0.2).
 A job whose name starts with "fail" raises at step 2. Metrics of step s are `expected_metrics(s)`.
 """
 from __future__ import annotations
@@ -45,12 +45,12 @@ def run_training(config, *, resume=False, on_iteration=None, should_stop=None, o
         time.sleep(delay)
         if config.name.startswith("fail") and step == 2:
             raise RuntimeError(f"injected failure at step {step}")
-        # In the real loop's order (qsgrpo/loop.py): the step's metrics go out (the driver records them)
-        # before its checkpoint, so a checkpoint never names a step the registry lacks. Checkpoint first,
-        # a driver killed between the two (tests/reliability/test_ray_head_restart.py, once in CI) resumed
-        # after a step whose metrics were never recorded, and the series missed it.
+        # The real loop's order (qsgrpo/loop.py): metrics out (the driver records them), then the
+        # checkpoint, so a checkpoint never names a step the registry lacks. The other way round, a driver
+        # killed between the two (tests/reliability/test_ray_head_restart.py) resumed past a step whose
+        # metrics were never recorded.
         if on_iteration is not None:
             on_iteration(step, expected_metrics(step))
-        write_atomic(checkpoint, json.dumps({"step": step}))  # as the real loop writes its files: a driver
-        # SIGKILLed mid-write (tests/reliability/test_ray_head_restart.py) left an empty checkpoint.json
+        # atomically, as the real loop writes its files: a driver SIGKILLed mid-write left an empty one
+        write_atomic(checkpoint, json.dumps({"step": step}))
     return {"state": "succeeded", "steps": config.iterations, "resumed_from": start, "pid": os.getpid()}
