@@ -31,8 +31,12 @@ in one of the expected states (compare-and-set), so an API cancel and a driver s
 win. Each call carries a fresh operation id stored with the change, so a retry after a reply lost
 to a dropped connection recognises its own write instead of reporting a conflict.
 
+Every other write to an existing job (`update`, `record_iteration`, `drop_steps_after`) is one
+script too (`_WRITE_LUA`) that writes only if the job's hash exists, so a job removed meanwhile is
+never re-created as a partial hash that no read decodes, however the calls interleave.
+
 Connection errors and timeouts are retried with bounded exponential backoff (redis-py's own retry
-is switched off so this is the only policy); every other operation is an idempotent overwrite.
+is switched off so this is the only policy); every write but `transition` is an idempotent overwrite.
 The registry knows nothing about Ray, HTTP or training.
 """
 from __future__ import annotations
@@ -83,6 +87,29 @@ end
 return 1
 """
 
+
+# KEYS[1] = job hash, KEYS[2] = its metrics series; ARGV = a step after which the series' steps are
+# removed ("" removes none), a step and its entry's JSON to store in the series ("" and "" for none),
+# a step whose series entry (after those writes) becomes the job's `metrics` ("" for none; "{}" where
+# the series has no such step), then field/value pairs for KEYS[1].
+# Returns 1 once written, -1 (and nothing written) if the job's hash does not exist.
+_WRITE_LUA = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return -1 end
+if ARGV[1] ~= '' then
+  local after = tonumber(ARGV[1])
+  for _, step in ipairs(redis.call('HKEYS', KEYS[2])) do
+    if tonumber(step) > after then redis.call('HDEL', KEYS[2], step) end
+  end
+end
+if ARGV[2] ~= '' then redis.call('HSET', KEYS[2], ARGV[2], ARGV[3]) end
+if ARGV[4] ~= '' then
+  redis.call('HSET', KEYS[1], 'metrics', redis.call('HGET', KEYS[2], ARGV[4]) or '{}')
+end
+for i = 5, #ARGV, 2 do
+  redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1])
+end
+return 1
+"""
 
 class JobRecord(BaseModel):
     """One job as stored; `config` is the validated job config with its paths resolved."""
@@ -301,6 +328,7 @@ class JobRegistry:
         self._retries, self._backoff_s, self._max_backoff_s = retries, backoff_s, max_backoff_s
         self._transition_script = client.register_script(_TRANSITION_LUA)
         self._create_script = client.register_script(_CREATE_LUA)
+        self._write_script = client.register_script(_WRITE_LUA)
 
     @classmethod
     def from_url(cls, url: str, prefix: str = "qsgrpo", socket_timeout_s: float = 5.0,
@@ -414,9 +442,7 @@ class JobRegistry:
 
     def update(self, job_id: str, **fields: Any) -> None:
         """Overwrite `fields` of an existing job (no state check)."""
-        key = self._job_key(job_id)
-        self._call(lambda: self._require(key, job_id))
-        self._call(lambda: self._client.hset(key, mapping=_encode({**fields, "updated_at": time.time()})))
+        self._write(job_id, fields)
 
     def record_iteration(self, job_id: str, step: int, metrics: dict[str, Any], drop_later: bool = False) -> None:
         """Store iteration `step`'s metrics in the series and as the job's latest step and metrics.
@@ -425,49 +451,32 @@ class JobRegistry:
 
         Non-finite floats are stored as null (JSON has no NaN); numpy/torch scalars as numbers.
         """
-        key = self._job_key(job_id)
         entry = {"step": step, **jsonable(metrics)}
-
-        def write() -> None:
-            self._require(key, job_id)
-            later = self._steps_after(key, step) if drop_later else []
-            pipe = self._client.pipeline(transaction=True)
-            if later:
-                pipe.hdel(f"{key}:metrics", *later)
-            pipe.hset(f"{key}:metrics", str(step), json.dumps(entry, allow_nan=False))
-            pipe.hset(key, mapping=_encode({"step": step, "metrics": entry, "updated_at": time.time()}))
-            pipe.execute()
-
-        self._call(write)
+        self._write(job_id, {"step": step, "metrics": entry}, drop_after=step if drop_later else None,
+                    series=(step, json.dumps(entry, allow_nan=False)))
 
     def drop_steps_after(self, job_id: str, step: int) -> None:
         """Remove the series' steps after `step` and make `step` the job's latest, with its metrics (or
         none): a resumed attempt continues from its checkpoint at `step`, so what the thrown-away
         attempt recorded after it is gone, even if the resumed one never records an iteration."""
+        if step > 0:
+            self._write(job_id, {"step": step}, drop_after=step, metrics_from=step)
+        else:
+            self._write(job_id, {"step": step, "metrics": {}}, drop_after=step)
+
+    def _write(self, job_id: str, fields: dict[str, Any], drop_after: int | None = None,
+               series: tuple[int, str] | None = None, metrics_from: int | None = None) -> None:
+        """`_WRITE_LUA`: `fields` (and `updated_at`) into the job's hash, the series' steps after
+        `drop_after` removed, `series` = (step, entry JSON) stored, the job's metrics set to the series'
+        entry at `metrics_from`, all in one step and only if the job exists (JobNotFound otherwise)."""
         key = self._job_key(job_id)
-
-        def write() -> None:
-            self._require(key, job_id)
-            later = self._steps_after(key, step)
-            kept = self._client.hget(f"{key}:metrics", str(step)) if step > 0 else None
-            pipe = self._client.pipeline(transaction=True)
-            if later:
-                pipe.hdel(f"{key}:metrics", *later)
-            pipe.hset(key, mapping=_encode({"step": step, "metrics": json.loads(_text(kept)) if kept else {},
-                                            "updated_at": time.time()}))
-            pipe.execute()
-
-        self._call(write)
-
-    def _require(self, key: str, job_id: str) -> None:
-        """JobNotFound unless the job's hash exists: a driver's write to a job removed meanwhile must
-        not leave a record of only its step and metrics, which no read can decode."""
-        if not self._client.exists(key):
+        step, entry = (str(series[0]), series[1]) if series else ("", "")
+        args = ["" if drop_after is None else str(drop_after), step, entry,
+                "" if metrics_from is None else str(metrics_from)]
+        for name, value in _encode({**fields, "updated_at": time.time()}).items():
+            args += [name, value]
+        if self._call(lambda: self._write_script(keys=[key, f"{key}:metrics"], args=args)) == -1:
             raise JobNotFound(job_id)
-
-    def _steps_after(self, key: str, step: int) -> list[bytes]:
-        """The fields of job hash `key`'s series whose step is after `step`."""
-        return [k for k in self._client.hkeys(f"{key}:metrics") if int(_text(k)) > step]
 
     def metrics(self, job_id: str) -> list[dict[str, Any]]:
         """The per-iteration series, ordered by step."""

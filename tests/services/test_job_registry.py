@@ -118,6 +118,49 @@ def test_a_job_removed_while_its_driver_writes_gets_no_partial_record_and_the_li
     assert [r.id for r in registry.list()] == [kept.id]  # the unreadable one is left out, and logged
 
 
+
+class _RemovedAfter(redis.Redis):
+    """A real client that, once `armed` is set to n, has job hash `victim` removed (through another
+    connection) right after the n-th command it sends: another client's delete landing between two
+    of the registry's calls."""
+
+    armed: int | None = None
+    victim: str = ""
+
+    def execute_command(self, *args, **options):
+        reply = super().execute_command(*args, **options)
+        if self.armed is not None:
+            self.armed -= 1
+            if self.armed == 0:
+                self.armed = None
+                redis.Redis(connection_pool=self.connection_pool).delete(self.victim)
+        return reply
+
+
+def test_a_job_removed_between_any_two_of_a_writes_calls_is_left_whole_or_gone(redis_server):
+    """Found by review: `update`, `record_iteration` and `drop_steps_after` checked that the job
+    existed, then wrote, in separate calls; a removal between them re-created the hash with only the
+    written fields. Each write is one script now: whenever the removal lands, the job's hash is
+    afterwards absent or a record that reads back whole."""
+    client = _RemovedAfter.from_url(redis_server)
+    reg = JobRegistry(client, prefix=f"t-{uuid.uuid4().hex[:8]}")
+    writes = {"update": lambda job_id: reg.update(job_id, attempts=2),
+              "record_iteration": lambda job_id: reg.record_iteration(job_id, 3, {"reward": 1.0}, drop_later=True),
+              "drop_steps_after": lambda job_id: reg.drop_steps_after(job_id, 1)}
+    for name, write in writes.items():
+        for n in range(1, 4):
+            job = _job(reg, name)
+            reg.record_iteration(job.id, 1, {"reward": 0.5})
+            client.victim, client.armed = f"{reg._prefix}:job:{job.id}", n
+            try:
+                write(job.id)
+            except JobNotFound:
+                pass
+            client.armed = None
+            raw = redis.Redis.from_url(redis_server).hgetall(client.victim)
+            assert not raw or reg._decode(raw).id == job.id, (name, n, sorted(raw))
+    reg.close()
+
 def test_cancel_flag(registry):
     job = _job(registry)
     assert registry.cancel_requested(job.id) is False
