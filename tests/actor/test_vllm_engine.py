@@ -355,6 +355,39 @@ def test_every_sequence_leaves_room_to_be_prompted_and_scored_again(base_engine,
     assert len(out[0][0].token_ids) >= 1 and all(c.token_ids == [] and c.finish_reason == "length" for c in out[1])
 
 
+
+def test_a_no_room_completion_carries_the_engines_version_and_other_refusals_raise(base_engine, hf_policy,
+                                                                                  tiny_tokenizer):
+    """The empty completion of a prompt with no room is the current policy version's (a group that
+    mixes it with sampled ones is not stale); a prompt vLLM refuses for anything but its length (a
+    token outside the vocabulary) raises instead of passing as an empty completion."""
+    from vllm.exceptions import VLLMValidationError
+
+    base_engine.load_weights(state_dict_for_engine(hf_policy), version=3)
+    over = random_prefix(base_engine.config.max_model_len + 8, seed=33, vocab=len(tiny_tokenizer))
+    [[empty]] = base_engine.sample([greedy(over, 4)])
+    assert (empty.token_ids, empty.version) == ([], 3)
+    with pytest.raises(VLLMValidationError):
+        base_engine.sample([greedy((10, 11, len(tiny_tokenizer) + 1000), 4)])
+
+
+def test_top_p_reaches_the_sampler_and_scoring_adds_to_no_sampling_counter(base_engine, tiny_tokenizer):
+    """A nucleus of one token (top_p near 0) samples the greedy text at temperature 1, the full
+    nucleus does not; `score` counts under `extra` only (the module docstring: stats count sampling)."""
+    prefix = random_prefix(30, seed=31, vocab=len(tiny_tokenizer))
+    [[top]] = base_engine.sample([greedy(prefix, 12)])
+    narrow = base_engine.sample([SampleRequest(prefix, n=6, max_tokens=12, temperature=1.0, top_p=1e-6, seed=7)])[0]
+    assert all(c.token_ids == top.token_ids for c in narrow)
+    full = base_engine.sample([SampleRequest(prefix, n=6, max_tokens=12, temperature=1.0, top_p=1.0, seed=7)])[0]
+    assert any(c.token_ids != top.token_ids for c in full)
+    before = base_engine.stats()
+    base_engine.score([ScoreRequest(prefix, (10, 11, 12))])
+    after = base_engine.stats()
+    counters = ("requests", "prompt_tokens", "cached_prompt_tokens", "generated_tokens")
+    assert [getattr(after, c) for c in counters] == [getattr(before, c) for c in counters]
+    assert after.extra["score_requests"] - before.extra["score_requests"] == 1
+    assert after.extra["scored_tokens"] - before.extra["scored_tokens"] == 3
+
 def test_a_second_in_process_engine_can_open_and_close_beside_the_first(base_engine, tiny_policy_dir,
                                                                          tiny_tokenizer):
     from actor.vllm_engine import EngineConfig, VLLMEngine
@@ -381,6 +414,57 @@ def test_engine_config_forbids_unknown_keys_and_pins_raw_logprobs():
     assert kwargs["logprobs_mode"] == "raw_logprobs" and kwargs["enable_prefix_caching"] is True
     assert "limit_mm_per_prompt" not in kwargs
     assert EngineConfig().llm_kwargs("/m", multimodal=True)["limit_mm_per_prompt"] == {"image": 4}
+
+
+def test_every_engine_setting_reaches_vllm_as_set():
+    """A GPU job changes values, not code (EngineConfig): each field, set away from its default,
+    is the keyword vLLM gets, and the model is the directory given."""
+    from actor.vllm_engine import EngineConfig
+
+    config = EngineConfig(dtype="bfloat16", tensor_parallel_size=2, gpu_memory_utilization=0.3,
+                          kv_cache_memory_bytes=123, enforce_eager=False, max_model_len=300, max_num_seqs=7,
+                          block_size=64, enable_prefix_caching=False, seed=5)
+    kwargs = config.llm_kwargs("/m", multimodal=False)
+    fields = ("dtype", "tensor_parallel_size", "gpu_memory_utilization", "kv_cache_memory_bytes", "enforce_eager",
+              "max_model_len", "max_num_seqs", "block_size", "enable_prefix_caching", "seed")
+    assert {f: kwargs[f] for f in fields} == {f: getattr(config, f) for f in fields}
+    assert kwargs["model"] == "/m" and kwargs["distributed_executor_backend"] == "mp"
+
+
+def test_request_seeds_stay_below_2_62_and_placeholders_are_read_under_each_name(tmp_path):
+    """process_seed's bound (so that seed + child is still a generator seed), every usual placeholder
+    name of a VLM config, and a generation config's single EOS id added to the tokenizer's."""
+    import json
+    from types import SimpleNamespace
+
+    from actor.vllm_engine import eos_token_ids, placeholder_ids, process_seed
+
+    torch.manual_seed(0)
+    seeds = [process_seed() for _ in range(256)]
+    assert all(0 <= s < 2**62 for s in seeds) and max(seeds) > 2**60  # drawn across the range
+    assert placeholder_ids(SimpleNamespace(image_token_index=5)) == [5]
+    assert placeholder_ids(SimpleNamespace(image_token_id=7, video_token_id=3, image_token_index="x")) == [3, 7]
+    (tmp_path / "generation_config.json").write_text(json.dumps({"eos_token_id": 5}))
+    assert eos_token_ids(str(tmp_path), 2) == [2, 5]
+
+
+def test_weights_sharing_storage_are_written_as_separate_tensors():
+    """Tied weights (an embedding and the head) share storage, which safetensors refuses to write;
+    the tensor-parallel and multiprocess loads write them cloned."""
+    from safetensors.torch import load_file
+
+    from actor.vllm_engine import VLLMEngine
+
+    engine = VLLMEngine.__new__(VLLMEngine)
+    engine._weights_dir = None
+    tied = torch.arange(6, dtype=torch.float32).reshape(2, 3)
+    try:
+        written = engine._write_safetensors({"embed.weight": tied, "lm_head.weight": tied, "norm": torch.ones(2)})
+        loaded = load_file(str(Path(written) / "model.safetensors"))
+        assert sorted(loaded) == ["embed.weight", "lm_head.weight", "norm"]
+        assert torch.equal(loaded["embed.weight"], tied) and torch.equal(loaded["lm_head.weight"], tied)
+    finally:
+        engine._weights_dir.cleanup()
 
 
 @pytest.mark.gpu
