@@ -125,3 +125,13 @@ def test_through_the_object_store_an_actor_gets_equal_tensors_and_loads_them(loc
     assert got["shared"] is True
     assert torch.equal(got["loaded"], sd["embed.weight"])
     ray.kill(receiver)
+
+
+def test_an_empty_tensor_keeps_its_dtype_and_shape_and_a_plain_state_dict_passes_through():
+    """Each tensor travels with its torch dtype and shape, one of no elements too (no bytes to view);
+    `from_wire` of a state dict that is not on the wire hands back its own tensors, no copy."""
+    back = from_wire(to_wire({"e": torch.empty(0, 3, dtype=torch.bfloat16), "x": torch.ones(2)}))
+    assert (back["e"].dtype, tuple(back["e"].shape)) == (torch.bfloat16, (0, 3))
+    assert torch.equal(back["x"], torch.ones(2))
+    plain = state_dict()
+    assert all(from_wire(plain)[name] is plain[name] for name in plain)
