@@ -64,3 +64,28 @@ def test_counts_rates_and_the_search_cache_ratio_by_hand():
     assert group_metrics(groups[1:], hq_threshold=2.05)["search_cache_hit_ratio"] == 0.0  # no search: 0, not 0/0
     grpo = group_metrics([Group("d", (1,), [_member(0.5)], False, "grpo", "none")], hq_threshold=2.05)
     assert (grpo["buffer_hits"], grpo["searches"], grpo["short_groups"]) == (0, 0, 0)
+
+
+def test_early_stops_count_only_the_searches_that_stopped_early():
+    from actor.search import SearchStats
+
+    stopped = SearchStats(simulations=2, nodes=3, generated_tokens=10, cached_prefix_tokens=0, prefix_tokens=5,
+                          early_stopped=True)
+    ran_out = SearchStats(simulations=4, nodes=6, generated_tokens=20, cached_prefix_tokens=0, prefix_tokens=5,
+                          early_stopped=False)
+    groups = [Group(s, (1,), [_member(1.0)], False, "no_cache", "none", search=stats)
+              for s, stats in (("a", stopped), ("b", ran_out))]
+    out = group_metrics(groups, hq_threshold=2.05)
+    assert (out["searches"], out["search_early_stops"], out["search_simulations"]) == (2, 1.0, 6.0)
+
+
+def test_a_group_without_members_and_a_response_without_tokens_are_counted_not_fatal():
+    """The loop hands every group of an iteration to `group_metrics`, a short one with no members
+    included (it leaves those out of training only); an empty response has no last token to be an
+    EOS, so at a budget it is neither ended by an EOS nor cut (0 tokens < max_tokens)."""
+    empty = GroupMember((), "", 0.0, (), "roll", 0, 0)
+    groups = [Group("a", (1,), [_member(2.1, length=4), empty], False, "grpo", "none"),
+              Group("b", (1,), [], True, "no_cache", "none")]
+    out = group_metrics(groups, hq_threshold=2.05, max_tokens=4, eos_ids={2})
+    assert (out["groups"], out["responses"], out["reward_best_mean"], out["short_groups"]) == (2, 2, 2.1, 1)
+    assert out["clip_ratio"] == 1 / 2
