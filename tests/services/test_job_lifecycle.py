@@ -154,22 +154,25 @@ def test_a_replaced_attempts_driver_does_not_end_its_successor(service, redis_se
 
     job = _submit(service, "replaced")
     first = job.submission_id
+    seen = {}  # checked after run_job, which records whatever `train` raises (an AssertionError too)
 
     def train(config, *, resume, on_iteration, should_stop):
         on_iteration(1, {"attempt": 1})
-        assert not should_stop()
+        seen["stop before"] = should_stop()
         service.launcher.status_of[first] = DriverStatus("UNKNOWN", False, "no record of it")
-        assert service.get(job.id).state == "failed"  # refreshed: a running job the cluster has no record of
+        seen["refreshed"] = service.get(job.id).state  # a running job the cluster has no record of
         second = service.resume(job.id).submission_id
-        assert service.registry.transition(job.id, ["queued"], "running", where={"submission_id": second})
+        seen["second runs"] = service.registry.transition(job.id, ["queued"], "running",
+                                                          where={"submission_id": second})
         service.registry.record_iteration(job.id, 1, {"attempt": 2}, drop_later=True)  # attempt 2's first step
         on_iteration(2, {"attempt": 1})  # not recorded, and attempt 1 stops at once
-        assert should_stop()
+        seen["stop after"] = should_stop()
         if ending == "raises":
             raise RuntimeError("attempt 1 died late")
         return {"state": "succeeded", "attempt": 1}
 
     run_job(service.registry, job.id, train, resume=False, redis_url=redis_server, submission_id=first)
+    assert seen == {"stop before": False, "refreshed": "failed", "second runs": True, "stop after": True}
     now = service.registry.get(job.id)
     assert (now.state, now.submission_id, now.summary, now.error) == \
         ("running", f"qsgrpo-replaced-{job.id}-2", None, None)
@@ -687,3 +690,18 @@ def test_a_driver_whose_end_write_landed_but_whose_reply_was_lost_knows_its_own_
     assert len(calls) == 2 and calls[1] == calls[0] and calls[0] in (ending, True)  # the retry saw its own write
     assert not [r for r in caplog.records if "recorded no failure" in r.message or "not recorded" in r.message]
     assert service.registry.get(job.id).state == ending
+
+
+def test_a_stored_config_that_no_longer_validates_is_recorded_as_the_failure(service, redis_server):
+    """A job stored by an older version whose config this one refuses: the driver records the
+    validation error as the job's failure (not a crash that leaves it queued)."""
+    from services.driver import main
+    from services.settings import Settings
+
+    job = _submit(service, "stale")
+    service.registry.update(job.id, config={"no_such_field": 1})
+    settings = Settings(redis_url=redis_server, redis_prefix=service.registry._prefix,
+                        training_entry="tests.services.fake_training:run_training")
+    assert main(["--job-id", job.id, "--submission-id", job.submission_id], settings=settings) == 1
+    failed = service.registry.get(job.id)
+    assert failed.state == "failed" and "ValidationError" in failed.error.split("\n")[0], failed.error
