@@ -83,3 +83,16 @@ def test_a_local_driver_gets_the_settings_it_needs_but_not_the_api_token(monkeyp
     env = subprocess_env(driver_env(settings))
     assert "s3cret" not in env.values() and env["QSGRPO_REDIS_URL"] == "redis://127.0.0.1:7000/0"
     assert env["PATH"] == os.environ["PATH"]  # the rest of the environment is kept
+
+
+def test_the_documented_defaults_and_from_env_of_a_mapping_reads_only_that_mapping(monkeypatch):
+    """The module docstring's table; `from_env` builds from any mapping given (an empty one too), the
+    process environment only when none is given; `to_env` without a token leaves it out, so the
+    settings it rebuilds keep auth off."""
+    s = Settings.from_env({})
+    assert (s.redis_url, s.redis_prefix, s.ray_address, s.ray_timeout_s, s.queued_grace_s, s.max_body_bytes,
+            s.launcher, s.training_entry) == ("redis://127.0.0.1:6379/0", "qsgrpo", "http://127.0.0.1:8265", 10.0,
+                                              120.0, 65536, "ray", "qsgrpo.run:run_training")
+    monkeypatch.setenv("QSGRPO_PORT", "9999")
+    assert Settings.from_env({}).port == 8000 and Settings.from_env().port == 9999
+    assert "QSGRPO_API_TOKEN" not in s.to_env() and Settings.from_env(s.to_env()) == s
