@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from services.local import free_port, start_redis
 
@@ -144,3 +145,64 @@ def test_the_local_redis_syncs_every_write_to_its_aof(tmp_path):
         client.close()
     finally:
         child.stop()
+
+
+def test_the_ray_gcs_is_never_put_on_6379(tmp_path):
+    from services.local import start_ray_head
+
+    with pytest.raises(ValueError, match="6379"):
+        start_ray_head(6379, 1, {}, tmp_path / "log")
+
+
+def test_the_local_redis_binds_loopback(tmp_path):
+    import redis
+
+    child = start_redis(tmp_path / "redis", free_port(), password="pw")
+    try:
+        client = redis.Redis.from_url(child.url)
+        assert client.config_get("bind") == {"bind": "127.0.0.1"}
+        client.close()
+    finally:
+        child.stop()
+
+
+def test_start_all_takes_the_environments_ray_token_a_generated_redis_password_and_the_data_dir(
+        tmp_path, monkeypatch):
+    """The processes themselves are stand-ins here (test_local_stack_starts_serves_and_stops runs
+    them): what each is started with."""
+    from services import local
+
+    calls = {}
+
+    def recorded(name, url):
+        def start(*args, **kwargs):
+            calls[name] = (args, kwargs)
+            return local.Child(name, None, url)
+        return start
+
+    monkeypatch.setattr(local, "start_redis", recorded("redis", "redis://r"))
+    monkeypatch.setattr(local, "start_ray_head", recorded("ray", "http://h"))
+    monkeypatch.setattr(local, "start_api", recorded("api", "http://a"))
+    monkeypatch.setenv("RAY_AUTH_TOKEN", "exported-ray-token")
+    children, secret = local.start_all(local._parse(["--data-dir", str(tmp_path)]))
+    assert secret["ray"] == "exported-ray-token" and calls["ray"][0][2]["RAY_AUTH_TOKEN"] == "exported-ray-token"
+    assert secret["redis"] and calls["redis"][0][2] == secret["redis"]
+    assert calls["api"][0][0]["QSGRPO_DATA_ROOT"] == str(tmp_path.resolve())
+
+
+def test_stop_all_stops_newest_first_and_the_defaults_are_the_documented_ports():
+    from services import local
+
+    order = []
+
+    class Recorded(local.Child):
+        def terminate(self):
+            order.append(self.name)
+
+        def finish(self, deadline):
+            pass
+
+    local.stop_all([Recorded("redis", None, ""), Recorded("ray", None, ""), Recorded("api", None, "")])
+    assert order == ["api", "ray", "redis"]
+    args = local._parse([])
+    assert (args.api_port, args.dashboard_port) == (8000, 8265)  # README's quick start
