@@ -1,0 +1,105 @@
+"""qsgrpo.run.run_training's own bookkeeping, its training and evaluation stood in: what a fresh
+start clears, what a resume evaluates, the hard-sample rule's thresholds and the summary's warnings."""
+from __future__ import annotations
+
+from tests.learner.test_learner import make_learner
+
+
+def test_a_fresh_start_drops_the_previous_runs_hard_held_out_ids(tmp_path, monkeypatch):
+    """evaluate_sets: the hard held-out subset is by *this* run's SFT policy's results; a fresh start in
+    a used out_dir must not inherit the previous run's ids (a resume keeps them)."""
+    import qsgrpo.run as run
+    from qsgrpo.config import load_config
+    from tests.qsgrpo.test_checkpoint_buffer import stand_in_training
+
+    stand_in_training(monkeypatch)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "hard_test_ids.json").write_text('["from-another-policy"]')
+    base = {"out_dir": str(out), "evaluate": False, "buffer.backend": "memory"}
+    run.run_training(load_config(overrides=base))
+    assert not (out / "hard_test_ids.json").exists()
+
+
+def test_a_fresh_start_drops_the_previous_runs_checkpoints(tmp_path, monkeypatch):
+    """README: `--resume` continues from the latest checkpoint; a fresh start in a used out_dir must not
+    leave the previous run's checkpoints for its own resume to continue from."""
+    import qsgrpo.run as run
+    from qsgrpo.config import load_config
+    from tests.qsgrpo.test_checkpoint_buffer import stand_in_training
+
+    stand_in_training(monkeypatch)
+    out = tmp_path / "run"
+    (out / "checkpoints" / "step_7").mkdir(parents=True)
+    run.run_training(load_config(overrides={"out_dir": str(out), "evaluate": False, "buffer.backend": "memory"}))
+    assert not (out / "checkpoints" / "step_7").exists()
+
+
+def _evaluating_stand_in(monkeypatch, start, state):
+    import qsgrpo.run as run
+    from tests.learner.test_learner import make_learner as ml
+
+    class Rollouts:
+        buffer = None
+
+        def buffer_size(self):
+            return 0
+
+        def push_weights(self, weights, version):
+            pass
+
+    tags = []
+    monkeypatch.setattr(run, "prepare_job", lambda job, progress=False, run_dir=None: run.JobPieces(
+        None, None, None, None, [], Rollouts(), ml(), []))
+    monkeypatch.setattr(run, "train", lambda *a, **k: {"state": state, "step": start})
+    monkeypatch.setattr(run, "evaluates", lambda job, data_dir: True)
+    monkeypatch.setattr(run, "evaluate_sets", lambda job, engine, tok, data_dir, tag: tags.append(tag) or {"n": 1})
+    monkeypatch.setattr(run, "resume_step", lambda job, learner, snapshot=None: start)
+    return tags
+
+
+def test_a_resumed_run_does_not_evaluate_its_trained_policy_as_before(tmp_path, monkeypatch):
+    """run.py: the "before" evaluation is the SFT policy's; a resume from step 3 evaluates only after."""
+    import qsgrpo.run as run
+    from qsgrpo.config import load_config
+
+    tags = _evaluating_stand_in(monkeypatch, 3, "succeeded")
+    summary = run.run_training(load_config(overrides={"out_dir": str(tmp_path / "run"), "buffer.backend": "memory"}),
+                               resume=True)
+    assert tags == ["after"] and summary["resumed_from"] == 3
+
+
+
+def test_hard_ids_use_each_threshold_for_its_own_metric():
+    """SPEC 7: nuScenes-style L2@3s > l2_threshold, NAVSIM-style PDMS < pdms_threshold (configurable)."""
+    from qsgrpo.config import load_config
+    from qsgrpo.run import _hard_ids
+
+    records = [{"sample_id": "a", "valid": True, "pdms": 0.7, "l2_3s": 0.6},
+               {"sample_id": "b", "valid": True, "pdms": 0.9, "l2_3s": 0.4}]
+    navsim = load_config(overrides={"benchmark": "navsim", "data.l2_threshold": 0.5, "data.pdms_threshold": 0.8})
+    assert _hard_ids(navsim, records) == ["a"]
+    nusc = load_config(overrides={"benchmark": "nuscenes", "data.l2_threshold": 0.5, "data.pdms_threshold": 0.8})
+    assert _hard_ids(nusc, records) == ["a"]
+
+
+def test_the_summary_lists_the_jobs_warnings(tmp_path, monkeypatch):
+    """README: such a job logs a warning when it starts and lists it under `warnings` in its summary."""
+    import json
+    import qsgrpo.run as run
+    from qsgrpo.config import load_config
+    from tests.learner.test_learner import make_learner as ml
+
+    class Rollouts:
+        buffer = None
+
+        def buffer_size(self):
+            return 0
+
+    monkeypatch.setattr(run, "prepare_job", lambda job, progress=False, run_dir=None: run.JobPieces(
+        None, None, None, None, [], Rollouts(), ml(), ["budget too small"]))
+    monkeypatch.setattr(run, "train", lambda *a, **k: {"state": "succeeded", "step": 1})
+    summary = run.run_training(load_config(overrides={"out_dir": str(tmp_path / "run"), "evaluate": False,
+                                                      "buffer.backend": "memory"}))
+    assert summary["warnings"] == ["budget too small"]
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["warnings"] == ["budget too small"]
