@@ -16,7 +16,7 @@ def test_sharded_old_logprobs_are_captured_once_per_iteration():
     captured at its first forward pass; a 2-step update on one rank equals the one-process one."""
     from learner.sharded import ShardedLearner, host_group
     from services.local import free_port
-    from tests.learner.test_learner import tiny_llama, weights
+    from tests.learner.test_learner import tiny_llama
 
     single = make_learner(updates_per_iteration=2)
     expected = single.update(groups_of(), None, single.ref_logprobs(groups_of()))

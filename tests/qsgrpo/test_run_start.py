@@ -2,8 +2,6 @@
 start clears, what a resume evaluates, the hard-sample rule's thresholds and the summary's warnings."""
 from __future__ import annotations
 
-from tests.learner.test_learner import make_learner
-
 
 def test_a_fresh_start_drops_the_previous_runs_hard_held_out_ids(tmp_path, monkeypatch):
     """evaluate_sets: the hard held-out subset is by *this* run's SFT policy's results; a fresh start in
