@@ -111,6 +111,7 @@ end
 return 1
 """
 
+
 class JobRecord(BaseModel):
     """One job as stored; `config` is the validated job config with its paths resolved."""
 
