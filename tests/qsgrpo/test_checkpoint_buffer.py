@@ -205,9 +205,10 @@ def test_a_metrics_row_cut_by_a_crash_does_not_stop_the_resume(job, caplog):
     assert _steps(job.out_dir) == [1, 2] and "does not parse" in caplog.text
 
 
-def stand_in_training(monkeypatch) -> list[int]:
+def stand_in_training(monkeypatch, warnings: tuple[str, ...] = ()) -> list[int]:
     """`run_training` with stand-ins for the policy, engine and loop (what it does around them is
-    under test): the list it returns gets the iterations of each job that is built."""
+    under test), the job built with `warnings`: the list it returns gets the iterations of each job
+    that is built."""
     import qsgrpo.run as run
 
     class Rollouts:
@@ -216,11 +217,14 @@ def stand_in_training(monkeypatch) -> list[int]:
         def buffer_size(self):
             return 0
 
+        def push_weights(self, weights, version):
+            pass
+
     built: list[int] = []
 
     def prepare(job, progress=False, run_dir=None):
         built.append(job.iterations)
-        return run.JobPieces(None, None, None, None, [], Rollouts(), make_learner(), [])
+        return run.JobPieces(None, None, None, None, [], Rollouts(), make_learner(), list(warnings))
 
     monkeypatch.setattr(run, "prepare_job", prepare)
     monkeypatch.setattr(run, "train", lambda *args, **kwargs: {"state": "succeeded"})

@@ -2,13 +2,14 @@
 start clears, what a resume evaluates, the hard-sample rule's thresholds and the summary's warnings."""
 from __future__ import annotations
 
+from tests.qsgrpo.test_checkpoint_buffer import stand_in_training
+
 
 def test_a_fresh_start_drops_the_previous_runs_hard_held_out_ids(tmp_path, monkeypatch):
     """evaluate_sets: the hard held-out subset is by *this* run's SFT policy's results; a fresh start in
     a used out_dir must not inherit the previous run's ids (a resume keeps them)."""
     import qsgrpo.run as run
     from qsgrpo.config import load_config
-    from tests.qsgrpo.test_checkpoint_buffer import stand_in_training
 
     stand_in_training(monkeypatch)
     out = tmp_path / "run"
@@ -24,7 +25,6 @@ def test_a_fresh_start_drops_the_previous_runs_checkpoints(tmp_path, monkeypatch
     leave the previous run's checkpoints for its own resume to continue from."""
     import qsgrpo.run as run
     from qsgrpo.config import load_config
-    from tests.qsgrpo.test_checkpoint_buffer import stand_in_training
 
     stand_in_training(monkeypatch)
     out = tmp_path / "run"
@@ -34,21 +34,12 @@ def test_a_fresh_start_drops_the_previous_runs_checkpoints(tmp_path, monkeypatch
 
 
 def _evaluating_stand_in(monkeypatch, start, state):
+    """`stand_in_training`, its loop ending in `state` at step `start` (a resume's from there), with
+    evaluation on and recorded: the list it returns gets the tag of each evaluation run."""
     import qsgrpo.run as run
-    from tests.learner.test_learner import make_learner as ml
 
-    class Rollouts:
-        buffer = None
-
-        def buffer_size(self):
-            return 0
-
-        def push_weights(self, weights, version):
-            pass
-
+    stand_in_training(monkeypatch)
     tags = []
-    monkeypatch.setattr(run, "prepare_job", lambda job, progress=False, run_dir=None: run.JobPieces(
-        None, None, None, None, [], Rollouts(), ml(), []))
     monkeypatch.setattr(run, "train", lambda *a, **k: {"state": state, "step": start})
     monkeypatch.setattr(run, "evaluates", lambda job, data_dir: True)
     monkeypatch.setattr(run, "evaluate_sets", lambda job, engine, tok, data_dir, tag: tags.append(tag) or {"n": 1})
@@ -67,7 +58,6 @@ def test_a_resumed_run_does_not_evaluate_its_trained_policy_as_before(tmp_path, 
     assert tags == ["after"] and summary["resumed_from"] == 3
 
 
-
 def test_hard_ids_use_each_threshold_for_its_own_metric():
     """SPEC 7: nuScenes-style L2@3s > l2_threshold, NAVSIM-style PDMS < pdms_threshold (configurable)."""
     from qsgrpo.config import load_config
@@ -84,18 +74,11 @@ def test_hard_ids_use_each_threshold_for_its_own_metric():
 def test_the_summary_lists_the_jobs_warnings(tmp_path, monkeypatch):
     """README: such a job logs a warning when it starts and lists it under `warnings` in its summary."""
     import json
+
     import qsgrpo.run as run
     from qsgrpo.config import load_config
-    from tests.learner.test_learner import make_learner as ml
 
-    class Rollouts:
-        buffer = None
-
-        def buffer_size(self):
-            return 0
-
-    monkeypatch.setattr(run, "prepare_job", lambda job, progress=False, run_dir=None: run.JobPieces(
-        None, None, None, None, [], Rollouts(), ml(), ["budget too small"]))
+    stand_in_training(monkeypatch, warnings=("budget too small",))
     monkeypatch.setattr(run, "train", lambda *a, **k: {"state": "succeeded", "step": 1})
     summary = run.run_training(load_config(overrides={"out_dir": str(tmp_path / "run"), "evaluate": False,
                                                       "buffer.backend": "memory"}))
