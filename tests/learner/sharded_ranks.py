@@ -120,6 +120,16 @@ def run(rank: int, world: int, port: int, out: str) -> None:
         before = guarded.export_weights()
         skipped = guarded.update(groups, None, ref)
         save("nan", {"metrics": skipped, "before": before, "after": guarded.export_weights(), "step": guarded.step})
+        # a NaN in the first of rank 0's two groups (three groups: shares of two and one) says "inputs"
+        first = make()
+        groups = three_groups()
+        ref = first.ref_logprobs(groups)
+        if rank == 0:
+            ref[0][0, 0] = float("nan")
+        save("nan_first_group", {"metrics": first.update(groups, None, ref)})
+        # two optimiser steps per iteration: old log-probs captured at the first step's forward pass only
+        twice = make(updates_per_iteration=2)
+        save("two_updates", {"metrics": iterate(twice, three_groups()), "weights": twice.export_weights()})
         # bfloat16 passes over float32 shards (FSDP's mixed precision)
         mixed = make(compute_dtype="bfloat16")
         from tests.learner.test_learner import linear_output_dtypes

@@ -141,6 +141,23 @@ def test_a_non_finite_input_on_one_rank_skips_the_step_on_every_rank(ranks):
         assert got["metrics"]["steps_skipped"] == 1 and got["metrics"]["skipped_nonfinite_inputs"] == 1
         assert got["step"] == 0 and "loss" not in got["metrics"]
     assert_weights_match(load("nan", 0)["after"], load("nan", 0)["before"])
+    for rank in range(WORLD):  # in a rank's first group, not its last: the reason stays "inputs"
+        got = load("nan_first_group", rank)["metrics"]
+        assert got["steps_skipped"] == 1 and got["skipped_nonfinite_inputs"] == 1
+
+
+def test_two_updates_per_iteration_capture_old_logprobs_once_as_one_process_does(ranks):
+    """The Learner's contract, on which the sharded one builds: with old=None a group's old log-probs
+    are captured at its first forward pass, so the second step's ratio moves off 1."""
+    load, *_ = ranks
+    policy = tiny_llama(0)
+    single = Learner(policy, copy.deepcopy(policy), PAD,
+                     LearnerSettings(**{**sharded_ranks.SETTINGS, "updates_per_iteration": 2}))
+    expected = sharded_ranks.iterate(single, sharded_ranks.three_groups())
+    assert expected["ratio_max"] > 1.0
+    for rank in range(WORLD):
+        assert_metrics_match(load("two_updates", rank)["metrics"], expected)
+    assert_weights_match(load("two_updates", 0)["weights"], single.export_weights())
 
 
 def test_a_one_process_checkpoint_resumes_on_two_ranks(ranks):
