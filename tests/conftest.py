@@ -20,9 +20,22 @@ The Ray clusters, one each for the whole session (a cluster start and stop cost 
   module, each actor it left under a name and each placement group it left is removed, and the
   fixture waits until both CPUs are free again, so each module starts on an empty cluster; a module
   after which they do not come free fails its teardown, and the local Ray is started anew.
+Each xdist worker (pyproject's `-n 2`) has its own of each of these, the toy build included, and
+runs torch with one OpenMP thread (OMP_NUM_THREADS=1 unless set): two workers of two threads each
+would oversubscribe the two cores.
+
+Order: the modules with a `slow` test run first, then those with a `heavy` one, then the rest, each
+group in collection order (`pytest_collection_modifyitems`). With `--dist loadfile
+--no-loadscope-reorder` a worker takes the next module as it frees, so the long ones start at once
+and the short ones fill in behind them. Under xdist's own order (most tests first) the one-test Ray
+scenarios came last and test_ray_resume ran alone for its last minutes. Measured on a 2-core AMD EPYC
+(AVX2), 2026-12-25: 1029 s in one process (the two cores 73% busy), 959 s under xdist's order, 901 s
+under this one (96% busy; the CPU time rises by 17%: each worker repeats the session fixtures, the
+toy build among them, and the processes contend).
 """
 from __future__ import annotations
 
+import os
 import secrets
 import shutil
 import signal
@@ -36,8 +49,25 @@ import pytest
 
 from services.local import free_port
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # one OpenMP thread per worker (module docstring)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 REDIS_BINARY = shutil.which("redis-server")
 _SKIP_REASON = "no redis-server binary on PATH (apt-get install redis-server)"
+
+
+def _module(item: pytest.Item) -> str:
+    return item.nodeid.split("::", 1)[0]
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """`slow` modules first, then `heavy` ones, then the rest (module docstring, "Order"); a stable
+    sort of whole modules, so each module's tests keep their order and stay together."""
+    rank: dict[str, int] = {}
+    for item in items:
+        own = 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("heavy") else 2
+        rank[_module(item)] = min(rank.get(_module(item), 2), own)
+    items.sort(key=lambda item: rank[_module(item)])
 
 
 def _ping(port: int) -> bool:

@@ -195,6 +195,7 @@ def test_seeds_reproduce_and_children_take_consecutive_seeds(base_engine, tiny_t
     assert different.token_ids != first[0].token_ids
 
 
+@pytest.mark.heavy  # about a minute, so its module starts early (tests/conftest.py, "Order")
 def test_a_multiprocess_engine_draws_by_this_processs_seeding(tiny_policy_dir):
     """Where vLLM samples in a process of its own (multiprocess mode here; tensor parallelism on
     GPUs), an unseeded request drew from that process's generators, seeded once at its start, so a

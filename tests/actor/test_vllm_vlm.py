@@ -13,6 +13,8 @@ from policy.prompting import encode_chat_prompt, prompt_inputs
 from qsgrpo.config import JobConfig
 from tests.vlm_policy import assert_learner_matches_engine
 
+pytestmark = pytest.mark.heavy  # over a minute (tests/conftest.py, "Order")
+
 
 @pytest.fixture(scope="module")
 def processor(vlm_policy):

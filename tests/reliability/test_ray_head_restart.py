@@ -35,7 +35,7 @@ from services.local import free_port, start_ray_head
 from tests.services.clusters import RayHead, head_env
 from tests.services.fake_training import expected_metrics
 
-pytestmark = pytest.mark.timeout(420)
+pytestmark = [pytest.mark.heavy, pytest.mark.timeout(420)]  # heavy: tests/conftest.py, "Order"
 ITERATIONS = 20  # the kill comes at step 2: 18 iterations of 0.3 s (FAKE_ITER_S) to spare
 GATED_ENTRY = "tests.services.gated_training:run_training"
 QUEUED_GRACE_S = 15.0  # above the default QSGRPO_RAY_TIMEOUT_S (10 s); a first submission takes over 1 s

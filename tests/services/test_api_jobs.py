@@ -15,6 +15,8 @@ import pytest
 
 from tests.services.fake_training import expected_metrics
 
+pytestmark = pytest.mark.heavy  # over a minute (tests/conftest.py, "Order")
+
 
 def _expected_entry(step: int) -> dict:
     entry = {"step": step, **expected_metrics(step)}

@@ -41,6 +41,8 @@ from services.ray_backend import (RayRollouts, actor_side_buffer, buffer_options
 from services.ray_learner import RayLearner
 from services.wire import from_wire
 
+pytestmark = pytest.mark.heavy  # about 2 min (tests/conftest.py, "Order")
+
 JOB = {"name": "raytest", "mode": "qs_grpo", "benchmark": "navsim", "seed": 7, "iterations": 1, "evaluate": False,
        "search": {"k": 2, "b": 2, "d": 2, "max_tokens": 24}, "group": {"g": 3, "topup_rounds": 1},
        "data": {"samples_per_iteration": 4}, "engine": {"max_model_len": 768, "kv_cache_gib": 1 / 16},
@@ -338,10 +340,10 @@ def test_an_actor_restarted_while_idle_samples_with_the_pushed_weights(rollouts,
     before, _ = draw()
     pid = rollouts.pids()[1]
     os.kill(pid, signal.SIGKILL)  # idle: no call of the backend's sees it die
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 240  # a restart starts vLLM anew: a minute and more beside another test
     while True:
         try:
-            info = ray.get(rollouts.actors[1].ready.options(max_task_retries=-1).remote(), timeout=60)
+            info = ray.get(rollouts.actors[1].ready.options(max_task_retries=-1).remote(), timeout=180)
         except ray.exceptions.RayActorError:
             info = None
         if info is not None and info["pid"] != pid:
