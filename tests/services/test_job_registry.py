@@ -116,7 +116,7 @@ def test_a_job_removed_while_its_driver_writes_gets_no_partial_record_and_the_li
     assert not store.exists(f"{registry._prefix}:job:{removed.id}")
     store.hset(f"{registry._prefix}:job:{odd.id}", "state", json.dumps("no such state"))  # written by hand
     assert [r.id for r in registry.list()] == [kept.id]  # the unreadable one is left out, and logged
-
+    store.close()
 
 
 class _RemovedAfter(redis.Redis):
@@ -144,22 +144,27 @@ def test_a_job_removed_between_any_two_of_a_writes_calls_is_left_whole_or_gone(r
     afterwards absent or a record that reads back whole."""
     client = _RemovedAfter.from_url(redis_server)
     reg = JobRegistry(client, prefix=f"t-{uuid.uuid4().hex[:8]}")
+    reader = redis.Redis.from_url(redis_server)
     writes = {"update": lambda job_id: reg.update(job_id, attempts=2),
               "record_iteration": lambda job_id: reg.record_iteration(job_id, 3, {"reward": 1.0}, drop_later=True),
               "drop_steps_after": lambda job_id: reg.drop_steps_after(job_id, 1)}
-    for name, write in writes.items():
-        for n in range(1, 4):
-            job = _job(reg, name)
-            reg.record_iteration(job.id, 1, {"reward": 0.5})
-            client.victim, client.armed = f"{reg._prefix}:job:{job.id}", n
-            try:
-                write(job.id)
-            except JobNotFound:
-                pass
-            client.armed = None
-            raw = redis.Redis.from_url(redis_server).hgetall(client.victim)
-            assert not raw or reg._decode(raw).id == job.id, (name, n, sorted(raw))
-    reg.close()
+    try:
+        for name, write in writes.items():
+            for n in range(1, 4):
+                job = _job(reg, name)
+                reg.record_iteration(job.id, 1, {"reward": 0.5})
+                client.victim, client.armed = f"{reg._prefix}:job:{job.id}", n
+                try:
+                    write(job.id)
+                except JobNotFound:
+                    pass
+                client.armed = None
+                raw = reader.hgetall(client.victim)
+                assert not raw or reg._decode(raw).id == job.id, (name, n, sorted(raw))
+    finally:
+        reader.close()
+        reg.close()
+
 
 def test_cancel_flag(registry):
     job = _job(registry)
