@@ -356,7 +356,6 @@ def test_every_sequence_leaves_room_to_be_prompted_and_scored_again(base_engine,
     assert len(out[0][0].token_ids) >= 1 and all(c.token_ids == [] and c.finish_reason == "length" for c in out[1])
 
 
-
 def test_a_no_room_completion_carries_the_engines_version_and_other_refusals_raise(base_engine, hf_policy,
                                                                                   tiny_tokenizer):
     """The empty completion of a prompt with no room is the current policy version's (a group that
@@ -388,6 +387,7 @@ def test_top_p_reaches_the_sampler_and_scoring_adds_to_no_sampling_counter(base_
     assert [getattr(after, c) for c in counters] == [getattr(before, c) for c in counters]
     assert after.extra["score_requests"] - before.extra["score_requests"] == 1
     assert after.extra["scored_tokens"] - before.extra["scored_tokens"] == 3
+
 
 def test_a_second_in_process_engine_can_open_and_close_beside_the_first(base_engine, tiny_policy_dir,
                                                                          tiny_tokenizer):

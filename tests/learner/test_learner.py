@@ -16,11 +16,12 @@ from learner.model import collate, collate_group, continuation_logprobs, group_l
 PAD = 0
 
 
-def tiny_llama(seed: int, tied: bool = False) -> LlamaForCausalLM:
+def tiny_llama(seed: int, tied: bool = False, **config) -> LlamaForCausalLM:
+    """`config`: further LlamaConfig fields (attention_dropout, say)."""
     torch.manual_seed(seed)
     config = LlamaConfig(vocab_size=100, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
                          num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=64,
-                         tie_word_embeddings=tied, pad_token_id=PAD, bos_token_id=1, eos_token_id=2)
+                         tie_word_embeddings=tied, pad_token_id=PAD, bos_token_id=1, eos_token_id=2, **config)
     return LlamaForCausalLM(config).to(torch.float32)
 
 

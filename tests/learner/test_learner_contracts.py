@@ -7,19 +7,14 @@ import copy
 import math
 
 import torch
-from transformers import LlamaConfig, LlamaForCausalLM
 
 from learner.learner import Learner, LearnerSettings, LRSchedule
-from tests.learner.test_learner import PAD, groups_of, make_learner, run_iteration
+from tests.learner.test_learner import PAD, groups_of, make_learner, run_iteration, tiny_llama
 
 
 def test_the_policy_stays_in_eval_mode_so_dropout_never_moves_rho():
     """learner.py docstring: both models stay in eval mode (no dropout), so rho = 1 on the first step."""
-    torch.manual_seed(0)
-    config = LlamaConfig(vocab_size=100, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
-                         num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=64,
-                         attention_dropout=0.5, pad_token_id=PAD, bos_token_id=1, eos_token_id=2)
-    policy = LlamaForCausalLM(config)
+    policy = tiny_llama(0, attention_dropout=0.5)
     learner = Learner(policy, copy.deepcopy(policy), PAD, LearnerSettings(lr=1e-3, warmup_ratio=0.0, total_steps=10))
     assert not learner.policy.training and not learner.reference.training
     groups = groups_of()
@@ -73,5 +68,3 @@ def test_old_logprobs_are_pi_olds_not_the_references():
     metrics = learner.update(groups, old, ref)
     assert abs(metrics["loss"] - float(loss.detach())) < 1e-6
     assert abs(metrics["kl_mean"] - float(stats["kl_mean"])) < 1e-9
-
-
