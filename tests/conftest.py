@@ -66,7 +66,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     rank: dict[str, int] = {}
     for item in items:
         own = 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("heavy") else 2
-        rank[_module(item)] = min(rank.get(_module(item), 2), own)
+        module = _module(item)
+        rank[module] = min(rank.get(module, 2), own)
     items.sort(key=lambda item: rank[_module(item)])
 
 
