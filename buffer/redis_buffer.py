@@ -32,6 +32,13 @@ from buffer.base import BufferEntry, HighQualityBuffer
 
 KEY_PREFIX = "qsgrpo:hq"
 T = TypeVar("T")
+
+
+def namespace_key(namespace: str) -> str:
+    """The Redis hash of buffer namespace `namespace` (its offers' token keys start with it too)."""
+    return f"{KEY_PREFIX}:{namespace}"
+
+
 RETRIABLE = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, TimeoutError)
 
 
@@ -101,7 +108,7 @@ class RedisBuffer(HighQualityBuffer):
         if retries < 0 or backoff_s < 0 or max_backoff_s < backoff_s:
             raise ValueError("need retries >= 0 and 0 <= backoff_s <= max_backoff_s")
         self._client = client
-        self._key = f"{KEY_PREFIX}:{namespace}"
+        self._key = namespace_key(namespace)
         self._retries = retries
         self._backoff_s = backoff_s
         self._max_backoff_s = max_backoff_s

@@ -7,6 +7,8 @@ Layout (`P` = the configured prefix, default `qsgrpo`):
 - `P:job:<id>`          hash, one JSON value per `JobRecord` field (plus `_op`, see below);
 - `P:job:<id>:metrics`  hash, field = iteration step, value = that iteration's metrics JSON, so a
                         resumed job that replays a step overwrites it instead of duplicating it;
+- `P:job:<id>:deleted`  the operation id of the `delete` that removed the job, for an hour (a retry
+                        after a lost reply knows its own delete);
 - `P:jobs`              sorted set of job ids scored by creation time (the listing order);
 - `P:out_dirs`          hash, field = a job's out_dir (absolute), value = the id of the job that
                         writes it: a new job's start clears its out_dir's checkpoints, so no two
@@ -33,10 +35,13 @@ to a dropped connection recognises its own write instead of reporting a conflict
 
 Every other write to an existing job (`update`, `record_iteration`, `drop_steps_after`) is one
 script too (`_WRITE_LUA`) that writes only if the job's hash exists, so a job removed meanwhile is
-never re-created as a partial hash that no read decodes, however the calls interleave.
+never re-created as a partial hash that no read decodes, however the calls interleave. `delete`
+removes a job (in the states its caller allows) with its series, its listing entry, its out_dir
+claim and the keys its caller names, in one script too.
 
 Connection errors and timeouts are retried with bounded exponential backoff (redis-py's own retry
-is switched off so this is the only policy); every write but `transition` is an idempotent overwrite.
+is switched off so this is the only policy); every write but `transition` and `delete` is an
+idempotent overwrite, and those two know their own write by its operation id.
 The registry knows nothing about Ray, HTTP or training.
 """
 from __future__ import annotations
@@ -110,6 +115,34 @@ for i = 5, #ARGV, 2 do
 end
 return 1
 """
+
+
+# KEYS[1] = job hash, KEYS[2] = its metrics series, KEYS[3] = the job index, KEYS[4] = out_dir claims,
+# KEYS[5] = their lexical index, KEYS[6] = the job's deletion mark, then further keys that go with the
+# job (its buffer's hash); ARGV = op id, the mark's lifetime in seconds, job id, the job's out_dir (""
+# for none), then the states (JSON) the job may be in. The out_dir's claim is freed only if it is the
+# job's. Returns 1 once removed (also when this op removed it on a try whose reply was lost: the mark
+# holds the op id), 0 (and nothing removed) if the job is in none of those states, -1 if it is missing.
+_DELETE_LUA = """
+if redis.call('GET', KEYS[6]) == ARGV[1] then return 1 end
+if redis.call('EXISTS', KEYS[1]) == 0 then return -1 end
+local state = redis.call('HGET', KEYS[1], 'state')
+local allowed = false
+for i = 5, #ARGV do
+  if ARGV[i] == state then allowed = true end
+end
+if not allowed then return 0 end
+if ARGV[4] ~= '' and redis.call('HGET', KEYS[4], ARGV[4]) == ARGV[3] then
+  redis.call('HDEL', KEYS[4], ARGV[4])
+  redis.call('ZREM', KEYS[5], ARGV[4])
+end
+redis.call('ZREM', KEYS[3], ARGV[3])
+redis.call('DEL', KEYS[1], KEYS[2])
+for i = 7, #KEYS do redis.call('DEL', KEYS[i]) end
+redis.call('SET', KEYS[6], ARGV[1], 'EX', ARGV[2])
+return 1
+"""
+DELETE_MARK_TTL_S = 3600  # outlives every retry of a delete, as the buffer's offer tokens do
 
 
 class JobRecord(BaseModel):
@@ -330,6 +363,7 @@ class JobRegistry:
         self._transition_script = client.register_script(_TRANSITION_LUA)
         self._create_script = client.register_script(_CREATE_LUA)
         self._write_script = client.register_script(_WRITE_LUA)
+        self._delete_script = client.register_script(_DELETE_LUA)
 
     @classmethod
     def from_url(cls, url: str, prefix: str = "qsgrpo", socket_timeout_s: float = 5.0,
@@ -483,6 +517,23 @@ class JobRegistry:
         """The per-iteration series, ordered by step."""
         raw = self._call(lambda: self._client.hgetall(f"{self._job_key(job_id)}:metrics"))
         return [json.loads(_text(raw[k])) for k in sorted(raw, key=lambda k: int(_text(k)))]
+
+    def delete(self, job_id: str, from_states: Iterable[str], *, out_dir: str | None = None,
+               keys: Iterable[str] = (), op: str | None = None) -> bool:
+        """Remove the job iff it is in `from_states`, in one step (`_DELETE_LUA`): its record, its metrics
+        series, its place in the listing, its claim on `out_dir` (freed only if the job holds it) and
+        `keys` (what else the job kept in this Redis); False, with nothing removed, in any other state;
+        JobNotFound if there is no such job. A toy build claim stays: the build stays on disk, and other
+        jobs may share it. `op` as for `transition`: a retry after a lost reply is True, not missing."""
+        job_key = self._job_key(job_id)
+        all_keys = [job_key, f"{job_key}:metrics", f"{self._prefix}:jobs", f"{self._prefix}:out_dirs",
+                    f"{self._prefix}:out_dirs:index", f"{job_key}:deleted", *keys]
+        args = [op or uuid.uuid4().hex, DELETE_MARK_TTL_S, job_id, out_dir or "",
+                *(json.dumps(s) for s in from_states)]
+        result = self._call(lambda: self._delete_script(keys=all_keys, args=args))
+        if result == -1:
+            raise JobNotFound(job_id)
+        return result == 1
 
     def request_cancel(self, job_id: str) -> None:
         self.update(job_id, cancel_requested=True)

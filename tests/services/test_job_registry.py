@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import redis
 
-from services.registry import JobNotFound, JobRegistry, OutDirTaken
+from services.registry import TERMINAL_STATES, JobNotFound, JobRegistry, OutDirTaken
 
 
 @pytest.fixture
@@ -83,6 +83,62 @@ def test_a_transition_retried_after_a_lost_reply_recognises_its_own_write(regist
     assert registry.transition(job.id, ["queued"], "running") is True  # not a spurious conflict
     assert registry._transition_script.calls == 2 and registry.get(job.id).state == "running"
     assert registry.transition(job.id, ["queued"], "running") is False  # a new op still sees the state
+
+
+def test_a_finished_job_is_deleted_whole_and_its_out_dir_can_be_claimed_again(registry, redis_server):
+    """`delete` (DELETE /jobs/{id}): the record, its series, its listing entry, its out_dir claim (with
+    that claim's index member) and the keys named go in one step. Another job's claim, the shared toy
+    build claim (the build stays on disk) and a key not named stay."""
+    prefix, client = registry._prefix, redis.Redis.from_url(redis_server)
+    try:
+        done = registry.create({}, "done", 3, "dddddddddddd", out_dir="/data/runs/a", build_dir="/data/cache/tiny")
+        other = registry.create({}, "other", 3, "oooooooooooo", out_dir="/data/runs/b", build_dir="/data/cache/tiny")
+        registry.record_iteration(done.id, 1, {"reward_mean": 0.5})
+        assert registry.transition(done.id, ["queued"], "succeeded")
+        client.hset(f"{prefix}:hq:job-{done.id}", "sample-1", "{}")  # what the job kept beside its record
+        client.set(f"{prefix}:unrelated", "1")
+        assert registry.delete(done.id, TERMINAL_STATES, out_dir="/data/runs/a", keys=[f"{prefix}:hq:job-{done.id}"])
+        with pytest.raises(JobNotFound):
+            registry.get(done.id)
+        assert registry.metrics(done.id) == [] and [r.id for r in registry.list()] == [other.id]
+        assert client.zrange(f"{prefix}:jobs", 0, -1) == [b"oooooooooooo"]  # not just skipped by `list`
+        assert client.hgetall(f"{prefix}:out_dirs") == {b"/data/runs/b": b"oooooooooooo"}
+        assert client.zrange(f"{prefix}:out_dirs:index", 0, -1) == [b"/data/runs/b"]
+        assert client.hgetall(f"{prefix}:builds") == {b"/data/cache/tiny": b"dddddddddddd"}
+        assert not client.exists(f"{prefix}:hq:job-{done.id}", f"{prefix}:job:{done.id}:metrics")
+        assert client.exists(f"{prefix}:unrelated")
+        registry.create({}, "again", 3, "aaaaaaaaaaaa", out_dir="/data/runs/a")  # freed
+        assert _refused(registry, "cccccccccccc", out_dir="/data/runs/a/inner").owner == "aaaaaaaaaaaa"
+        with pytest.raises(JobNotFound):
+            registry.delete(done.id, TERMINAL_STATES)
+    finally:
+        client.close()
+
+
+def test_a_delete_removes_a_job_only_in_the_states_it_names_and_frees_only_its_own_claim(registry, redis_server):
+    client = redis.Redis.from_url(redis_server)
+    try:
+        running = registry.create({}, "running", 3, "rrrrrrrrrrrr", out_dir="/data/runs/r")
+        assert registry.transition(running.id, ["queued"], "running")
+        assert not registry.delete(running.id, TERMINAL_STATES, out_dir="/data/runs/r")
+        assert registry.get(running.id).state == "running" and registry.metrics(running.id) == []
+        ended = _job(registry, "ended")
+        assert registry.transition(ended.id, ["queued"], "failed")
+        assert registry.delete(ended.id, TERMINAL_STATES, out_dir="/data/runs/r")  # names a claim it does not hold
+        assert client.hgetall(f"{registry._prefix}:out_dirs") == {b"/data/runs/r": b"rrrrrrrrrrrr"}
+        assert [r.id for r in registry.list()] == [running.id]
+    finally:
+        client.close()
+
+
+def test_a_delete_retried_after_a_lost_reply_recognises_its_own_removal(registry):
+    job = _job(registry)
+    assert registry.transition(job.id, ["queued"], "cancelled")
+    registry._delete_script = _ReplyLost(registry._delete_script)
+    assert registry.delete(job.id, TERMINAL_STATES) is True  # not "no such job"
+    assert registry._delete_script.calls == 2
+    with pytest.raises(JobNotFound):  # a new delete: the job is gone
+        registry.delete(job.id, TERMINAL_STATES)
 
 
 def test_iteration_metrics_form_an_ordered_series_and_replays_overwrite(registry):
