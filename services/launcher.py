@@ -12,6 +12,11 @@
   `qsgrpo-<name>-<job id>-<attempt>`. The requeue claims the next attempt in the same step, only
   from the attempt the resume read: two resumes that race get one attempt between them (the other
   is a conflict), and a cancel before the driver starts leaves that driver nothing to run.
+- delete: a finished job (`succeeded`, `failed` or `cancelled`, and its driver exited) loses its
+  record, metrics series and listing entry, its claim on its out_dir (which a new job may then name,
+  once it holds no run) and its high-quality buffer in Redis, in one registry step that checks the
+  state again (a resume that came first wins: a conflict); then the launcher forgets every attempt's
+  submission (Ray deletes its job records). Files on disk stay: the out_dir and the drivers' logs.
 - refresh: a job the registry calls active whose driver the launcher reports finished (killed,
   crashed before recording a result) is marked `failed` (or `cancelled` if a cancel was asked for),
   so a dead driver never leaves a job `running` forever. So is a `running` job whose submission
@@ -44,8 +49,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from buffer.redis_buffer import namespace_key
 from qsgrpo.config import JobConfig
-from services.registry import ACTIVE_STATES, MAX_ERROR_CHARS, JobRecord, JobRegistry
+from services.registry import ACTIVE_STATES, MAX_ERROR_CHARS, TERMINAL_STATES, JobRecord, JobRegistry
 from services.settings import Settings
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -80,6 +86,9 @@ class Launcher(Protocol):
 
     def status(self, submission_id: str, driver_pid: int | None = None) -> DriverStatus | None:
         """The driver's state, or None where the launcher cannot tell."""
+
+    def forget(self, submission_ids: list[str]) -> None:
+        """Drop what the launcher keeps of these finished submissions (a deleted job's); never raises."""
 
 
 def driver_command(job_id: str, submission_id: str, resume: bool) -> list[str]:
@@ -177,9 +186,13 @@ class RayJobLauncher:
     def stop(self, submission_id: str, driver_pid: int | None = None) -> None:  # the pid is a Ray node's
         self._call(f"stop {submission_id}", lambda: self._jobs().stop_job(submission_id))
 
-    def status(self, submission_id: str, driver_pid: int | None = None) -> DriverStatus | None:
+    def _gave_up_lately(self) -> bool:
+        """Whether a call gave up in the last `timeout_s` (class docstring)."""
         gave_up_at = self._gave_up_at
-        if gave_up_at is not None and time.monotonic() - gave_up_at < self._timeout_s:
+        return gave_up_at is not None and time.monotonic() - gave_up_at < self._timeout_s
+
+    def status(self, submission_id: str, driver_pid: int | None = None) -> DriverStatus | None:
+        if self._gave_up_lately():
             return None  # a call gave up moments ago: cannot tell, without waiting on the dashboard again
         try:
             info = self._call(f"status of {submission_id}", lambda: self._jobs().get_job_info(submission_id))
@@ -194,6 +207,25 @@ class RayJobLauncher:
             self._client = None
             return None
         return DriverStatus(str(info.status.value), info.status.is_terminal(), info.message or "")
+
+    def forget(self, submission_ids: list[str]) -> None:
+        """Delete the cluster's records of the submissions (Ray's `delete_job`; the dashboard then no
+        longer lists them, and Ray keeps their logs on disk). One the cluster has no record of (never
+        submitted, or lost with a restarted head) is skipped; any other refusal is logged, and a call
+        that gives up ends the rest, as does one that gave up moments ago (as for `status`)."""
+        for sid in submission_ids:
+            if self._gave_up_lately():
+                log.warning("Ray job records of %s left: the Ray dashboard at %s did not answer moments ago",
+                            submission_ids, self._address)
+                return
+            try:
+                self._call(f"delete {sid}", lambda sid=sid: self._jobs().delete_job(sid))
+            except RayTimeout as exc:
+                log.warning("Ray job records of %s left: %s", submission_ids, exc)
+                return
+            except Exception as exc:
+                if not (isinstance(exc, RuntimeError) and "status code 404" in str(exc)):
+                    log.warning("could not delete Ray job %s: %s", sid, exc)
 
 
 def is_driver(pid: int) -> bool:
@@ -278,6 +310,11 @@ class SubprocessLauncher:
         if code is None:
             return DriverStatus("RUNNING", False)
         return DriverStatus("SUCCEEDED" if code == 0 else "FAILED", True, f"driver exit code {code}")
+
+    def forget(self, submission_ids: list[str]) -> None:
+        """Drop the process handles; the logs stay in `log_dir`, as Ray keeps its jobs' logs."""
+        for sid in submission_ids:
+            self._procs.pop(sid, None)
 
 
 def make_launcher(settings: Settings) -> Launcher:
@@ -391,6 +428,24 @@ class JobService:
             self.registry.transition(job_id, ["queued"], "cancelled", finished_at=time.time(),
                                      where={"cancel_requested": True, "submission_id": record.submission_id})
         return self.registry.get(job_id)
+
+    def delete(self, job_id: str) -> None:
+        """Remove a finished job (module docstring); JobConflict while it or its driver is still active."""
+        record = self.get(job_id)
+        if record.state in ACTIVE_STATES:
+            raise JobConflict(f"job {job_id} is {record.state}; cancel it and let it end before deleting it")
+        if record.submission_id is not None:
+            status = self.launcher.status(record.submission_id, driver_pid=record.driver_pid)
+            if status is not None and not status.terminal and status.state != UNKNOWN:
+                raise JobConflict(f"job {job_id} is {record.state}, but its driver ({record.submission_id}) is still "
+                                  f"{status.state}; delete it once the driver exits (seconds)")
+        buffer = record.config.get("buffer") or {}
+        in_redis = buffer.get("backend") == "redis" and buffer.get("namespace")
+        keys = [namespace_key(buffer["namespace"])] if in_redis else []
+        # The state is checked again in the same step as the removal: a resume since the read wins.
+        if not self.registry.delete(job_id, TERMINAL_STATES, out_dir=record.config.get("out_dir"), keys=keys):
+            raise JobConflict(f"job {job_id} changed state; try again")
+        self.launcher.forget([submission_id(record, attempt) for attempt in range(1, record.attempts + 1)])
 
     def resume(self, job_id: str) -> JobRecord:
         record = self.get(job_id)

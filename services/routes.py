@@ -16,7 +16,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from qsgrpo.config import JobConfig
@@ -130,6 +130,16 @@ def cancel_job(job_id: JobId, jobs: JobsDep,
                              503: {"description": "Cannot launch"}})
 def resume_job(job_id: JobId, jobs: JobsDep) -> JobDetail:
     return JobDetail.of(jobs.resume(job_id))
+
+
+@jobs_router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT, response_class=Response,
+                    responses={404: {"description": "No such job"},
+                               409: {"description": "Queued or running, or its driver has not exited yet"}})
+def delete_job(job_id: JobId, jobs: JobsDep) -> Response:
+    """Remove a finished job's record, metrics, out_dir claim and buffer (`JobService.delete`); its
+    files stay on disk."""
+    jobs.delete(job_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @jobs_router.get("/{job_id}/dashboard", response_class=HTMLResponse, responses={404: {"description": "No such job"}})

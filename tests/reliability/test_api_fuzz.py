@@ -5,7 +5,8 @@ The API runs with the subprocess launcher and the training entry tests.reliabili
 (returns at once), so a job the fuzz manages to create launches a real driver process that trains
 nothing. Every operation of the schema gets a bounded number of generated requests (positive and
 negative data, authenticated); a share of the path ids is replaced by ids of jobs that exist
-(one succeeded, one failed), so cancel/resume/metrics see real records too. Checked per request:
+(one succeeded, one failed), so cancel/resume/metrics see real records too, and for DELETE by ids
+of two other finished jobs kept for it, which it removes. Checked per request:
 - no 5xx (schemathesis `not_a_server_error`), documented status codes, responses conform to the
   schema and content type;
 - a schema-invalid body gets a 4xx; a missing or malformed Authorization header (schemathesis's
@@ -13,16 +14,19 @@ negative data, authenticated); a share of the path ids is replaced by ids of job
 - every 4xx is structured: JSON `{"detail": ...}` naming the problem, for a 422 a list of
   `{loc, msg, type}` errors;
 - refused before any work starts: a POST /jobs answered other than 201 created no registry record.
-Afterwards: every job the fuzz created had a driver launched (one driver log each) and ended
-`succeeded`, i.e. the config stored for it validated again in the driver; and explicit configs one
-step beyond each numeric bound of the schema, bodies over the size limit, and hand-picked bodies
-that got a 500 before the fixes (lone surrogates, NaN/Infinity, `~user` and over-long paths) are
-refused with a 4xx naming the field, creating nothing.
+Afterwards: every job the fuzz created had a driver launched (one driver log each, which stays
+when a job is deleted) and ended `succeeded`, i.e. the config stored for it validated again in the
+driver; DELETE removed both jobs kept for it; and explicit configs one step beyond each numeric
+bound of the schema, bodies over the size limit, and hand-picked bodies that got a 500 before the
+fixes (lone surrogates, NaN/Infinity, `~user` and over-long paths) are refused with a 4xx naming
+the field, creating nothing.
 """
 from __future__ import annotations
 
 import itertools
 import json
+import os
+import time
 from collections import Counter
 
 import pytest
@@ -42,17 +46,22 @@ EXAMPLES = 15  # per operation and generation mode
 # to reject; negative headers and bodies are checked by hand below.
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 TALLY: Counter = Counter()
-SEEDED: list[str] = []
+SEEDED: list[str] = []  # one succeeded job and one failed, for every operation on a job but DELETE
+DOOMED: list[str] = []  # the same again, for DELETE (each of one attempt: none is resumed)
 
 
 @pytest.fixture(scope="module")
 def fuzz_api(api_factory):
     api = api_factory(training_entry=FUZZ_ENTRY, ray=False, QSGRPO_LAUNCHER="subprocess")
     with api.client() as client:
-        for name in ("seed-ok", "fail-seed"):
-            SEEDED.append(client.post("/jobs", json={"name": name, "iterations": 1}).json()["id"])
-        for job_id in SEEDED:
-            api.wait_for_state(client, job_id, {"succeeded", "failed"}, timeout_s=60)
+        for ids, names in ((SEEDED, ("seed-ok", "fail-seed")), (DOOMED, ("doom-ok", "fail-doom"))):
+            ids += [client.post("/jobs", json={"name": name, "iterations": 1}).json()["id"] for name in names]
+        for job_id in SEEDED + DOOMED:
+            pid = api.wait_for_state(client, job_id, {"succeeded", "failed"}, timeout_s=60)["driver_pid"]
+            deadline = time.monotonic() + 30
+            while os.path.exists(f"/proc/{pid}"):  # exited: a delete is not refused for a driver still exiting
+                assert time.monotonic() < deadline, f"driver {pid} of job {job_id} still running"
+                time.sleep(0.1)
     return api
 
 
@@ -113,7 +122,7 @@ def test_no_request_gets_a_5xx_and_every_error_is_structured(method, path, mode,
     def one_request(case):
         n = next(_ids)
         if "job_id" in (case.path_parameters or {}) and n % 3 < 2:  # two in three: a job that exists
-            case.path_parameters["job_id"] = SEEDED[n % 3]
+            case.path_parameters["job_id"] = (DOOMED if method == "DELETE" else SEEDED)[n % 3]
         negative = {loc.value for loc, info in case.meta.components.items() if info.mode == GenerationMode.NEGATIVE}
         jobs_before = registry_jobs()
         # A negative header is a missing or malformed Authorization: sent as generated, it must get 401.
@@ -122,6 +131,7 @@ def test_no_request_gets_a_5xx_and_every_error_is_structured(method, path, mode,
         TALLY["requests"] += 1
         TALLY[f"status_{response.status_code}"] += 1
         TALLY["5xx"] += response.status_code >= 500
+        TALLY["deleted"] += method == "DELETE" and response.status_code == 204
         case.validate_response(response, checks=CHECKS)
         if 400 <= response.status_code < 500:
             assert_structured_error(response)
@@ -225,16 +235,18 @@ def test_fuzzed_jobs_launched_drivers_that_trained_nothing_and_totals(fuzz_api, 
     assert TALLY["requests"] >= len(schema_operations()) * EXAMPLES, TALLY  # the fuzz ran
     with fuzz_api.client() as client:
         jobs = client.get("/jobs", params={"limit": 1000}).json()["jobs"]
-        mine = [j for j in jobs if j["id"] not in SEEDED]
+        mine = [j for j in jobs if j["id"] not in SEEDED + DOOMED]
         for job in mine:
             final = fuzz_api.wait_for_state(client, job["id"], {"succeeded", "failed", "cancelled"}, timeout_s=120)
             assert final["state"] == ("failed" if job["name"].startswith("fail") else "succeeded"), final
     logs = list((fuzz_api.data_root / "logs").glob("*.log"))
-    assert len(logs) == sum(_attempts(fuzz_api))  # one driver per submission, none for a refused body
+    assert TALLY["deleted"] == len(DOOMED) and not set(DOOMED) & {j["id"] for j in jobs}
+    # one driver per submission, none for a refused body; a deleted job's log stays
+    assert len(logs) == sum(_attempts(fuzz_api)) + len(DOOMED)
     assert TALLY["5xx"] == 0
     figures.update(requests=TALLY["requests"], five_xx=TALLY["5xx"], jobs_created=TALLY["jobs_created"],
                    beyond_limit_refused=TALLY["beyond_limit_refused"], adversarial_refused=TALLY["adversarial_refused"],
-                   drivers_launched=len(logs),
+                   drivers_launched=len(logs), jobs_deleted=TALLY["deleted"],
                    statuses={k[7:]: v for k, v in sorted(TALLY.items()) if k.startswith("status_")},
                    schemathesis=schemathesis.SCHEMATHESIS_VERSION, examples_per_operation=EXAMPLES)
 

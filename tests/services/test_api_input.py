@@ -10,6 +10,9 @@ import time
 from datetime import datetime
 
 import pytest
+import redis
+
+from buffer.redis_buffer import namespace_key
 
 
 @pytest.fixture(scope="module")
@@ -200,6 +203,7 @@ def _routes(live) -> list[tuple[str, str]]:
 
 def test_every_route_but_the_probes_needs_the_token(live):
     routes = _routes(live)
+    assert ("DELETE", "/jobs/0123456789ab") in routes
     assert {path for _, path in routes} >= {"/jobs", "/jobs/0123456789ab", "/jobs/0123456789ab/metrics",
                                             "/jobs/0123456789ab/cancel", "/jobs/0123456789ab/resume",
                                             "/jobs/0123456789ab/dashboard", "/openapi.json"}
@@ -219,6 +223,8 @@ def test_every_route_but_the_probes_needs_the_token(live):
         assert client.get("/jobs").status_code == 200
         assert client.get("/jobs/0123456789ab").status_code == 404
         assert client.get("/jobs/not-an-id").status_code == 422
+        assert client.delete("/jobs/0123456789ab").status_code == 404
+        assert client.delete("/jobs/not-an-id").status_code == 422
 
 
 def test_only_readiness_asks_redis_so_a_redis_outage_does_not_fail_liveness(api_factory, redis_launcher):
@@ -353,6 +359,39 @@ def test_subprocess_launcher_runs_and_cancels_jobs_without_ray(api_factory):
         while os.path.exists(f"/proc/{pid}"):
             assert time.monotonic() < deadline, open(f"/proc/{pid}/status").read().splitlines()[:3]
             time.sleep(0.1)
+
+
+def test_a_finished_job_is_deleted_through_the_api_and_its_out_dir_given_to_a_new_job(api_factory, redis_server):
+    local = api_factory(ray=False, QSGRPO_LAUNCHER="subprocess")
+    body = {"name": "deleted", "iterations": 2, "out_dir": "runs/reused"}
+    store = redis.Redis.from_url(redis_server)
+    with local.client() as client:
+        job_id = client.post("/jobs", json=body).json()["id"]
+        long_id = client.post("/jobs", json={"name": "still-running", "iterations": 500}).json()["id"]
+        done = local.wait_for_state(client, job_id, {"succeeded", "failed"}, timeout_s=60)
+        local.wait_for_state(client, long_id, {"running"}, timeout_s=60)
+        store.hset(namespace_key(f"job-{job_id}"), "sample-1", "{}")  # as a rollout would have
+        refused = {"running": client.delete(f"/jobs/{long_id}"), "out_dir taken": client.post("/jobs", json=body)}
+        deadline = time.monotonic() + 30
+        while (deleted := client.delete(f"/jobs/{job_id}")).status_code == 409:  # its driver still exiting
+            assert "delete it once the driver exits" in deleted.json()["detail"] and time.monotonic() < deadline
+            time.sleep(0.1)
+        gone = [client.get(f"/jobs/{job_id}"), client.get(f"/jobs/{job_id}/metrics"), client.delete(f"/jobs/{job_id}")]
+        listed = [j["id"] for j in client.get("/jobs").json()["jobs"]]
+        again = client.post("/jobs", json=body)
+        client.post(f"/jobs/{long_id}/cancel", params={"force": "true"})
+        for job in [long_id] + ([again.json()["id"]] if again.status_code == 201 else []):
+            local.wait_for_state(client, job, {"succeeded", "failed", "cancelled"}, timeout_s=60)
+    buffer_left = store.exists(namespace_key(f"job-{job_id}"))
+    store.close()
+    assert done["state"] == "succeeded", done["error"]
+    assert refused["running"].status_code == 409 and "cancel it" in refused["running"].json()["detail"]
+    assert _locs(refused["out_dir taken"]) == [("body", "out_dir")]
+    assert deleted.status_code == 204 and deleted.content == b""
+    assert [r.status_code for r in gone] == [404, 404, 404] and listed == [long_id]
+    assert not buffer_left
+    assert again.status_code == 201, again.text  # the out_dir's claim went with the job
+    assert (local.data_root / "logs" / f"{done['submission_id']}.log").exists()  # files on disk stay
 
 
 def test_subprocess_drivers_outlive_an_api_restart_and_are_still_tracked_by_their_pid(api_factory):

@@ -8,6 +8,7 @@ import os
 import re
 import signal
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -159,6 +160,26 @@ def test_failure_is_recorded_with_its_error(api):
     assert failed["state"] == "failed" and failed["step"] == 1
     assert failed["error"].startswith("RuntimeError: injected failure at step 2")
     assert "fake_training.py" in failed["error"]  # with the traceback
+
+
+def test_a_deleted_job_leaves_the_ray_cluster_no_record_of_its_submissions(api, ray_head):
+    with api.client() as client:
+        job_id = _post(client, {"name": "fail-then-delete", "iterations": 3})
+        failed = api.wait_for_state(client, job_id, {"failed", "succeeded"})
+        assert client.post(f"/jobs/{job_id}/resume").status_code == 200  # a second attempt, failing again
+        done = api.wait_for_state(client, job_id, {"failed", "succeeded"})
+        submissions = [failed["submission_id"], done["submission_id"]]
+        for sid in submissions:
+            _ray_job_when_done(ray_head, sid)
+        deleted = client.delete(f"/jobs/{job_id}")
+        gone = client.get(f"/jobs/{job_id}")
+    assert submissions == [f"qsgrpo-fail-then-delete-{job_id}-{n}" for n in (1, 2)]
+    assert deleted.status_code == 204, deleted.text
+    assert gone.status_code == 404
+    for sid in submissions:
+        with pytest.raises(urllib.error.HTTPError) as missing:
+            _ray_job(ray_head, sid)
+        assert missing.value.code == 404
 
 
 def test_killed_driver_is_marked_failed_then_resumes_from_its_checkpoint(api):

@@ -7,16 +7,19 @@ import time
 import uuid
 
 import pytest
+import redis
 
+from buffer.redis_buffer import namespace_key
 from qsgrpo.config import JobConfig
 from services.launcher import RESUMABLE_STATES, DriverStatus, JobConflict, JobService, LaunchError
-from services.registry import JobRegistry
+from services.registry import JobNotFound, JobRegistry
 
 
 class ScriptedLauncher:
     def __init__(self):
         self.submitted: list[tuple[str, str, bool]] = []
         self.stopped: list[str] = []
+        self.forgotten: list[str] = []
         self.status_of: dict[str, DriverStatus] = {}
         self.fail_next = False
 
@@ -34,6 +37,9 @@ class ScriptedLauncher:
     def status(self, submission_id, driver_pid=None):
         return self.status_of.get(submission_id)
 
+    def forget(self, submission_ids):
+        self.forgotten += submission_ids
+
 
 @pytest.fixture
 def service(redis_server):
@@ -49,7 +55,12 @@ def is_requeue(from_states, to_state) -> bool:
 
 def _submit(service: JobService, name: str = "job"):
     job_id = uuid.uuid4().hex[:12]
-    return service.submit(JobConfig(name=name, iterations=3, out_dir=f"/data/{job_id}"), job_id)
+    return _submit_to(service, f"/data/{job_id}", name, job_id)
+
+
+def _submit_to(service: JobService, out_dir: str, name: str = "job", job_id: str | None = None):
+    job_id = job_id or uuid.uuid4().hex[:12]
+    return service.submit(JobConfig(name=name, iterations=3, out_dir=out_dir), job_id)
 
 
 def test_cancelling_a_queued_job_stops_it_at_once(service):
@@ -83,6 +94,61 @@ def test_a_dead_driver_fails_the_job_which_then_resumes_with_a_new_submission(se
     resumed = service.resume(job.id)
     assert (resumed.state, resumed.attempts, resumed.error, resumed.resume) == ("queued", 2, None, True)
     assert service.launcher.submitted[-1] == (job.id, f"qsgrpo-crashy-{job.id}-2", True)
+
+
+def test_a_finished_job_is_deleted_with_its_buffer_and_every_attempts_submission_forgotten(service, redis_server):
+    job_id = uuid.uuid4().hex[:12]
+    namespace = f"job-{job_id}"  # as the service sets it (services/paths.py)
+    job = service.submit(JobConfig(name="gone", iterations=3, out_dir=f"/data/{job_id}",
+                                   buffer={"backend": "redis", "namespace": namespace}), job_id)
+    service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "exit code -9")
+    assert service.get(job.id).state == "failed"
+    resumed = service.resume(job.id)
+    assert service.registry.transition(job.id, ["queued"], "succeeded")  # what the driver does
+    store = redis.Redis.from_url(redis_server)
+    try:
+        store.hset(namespace_key(namespace), "sample-1", "{}")  # the job's high-quality buffer
+        with pytest.raises(JobConflict, match="still PENDING; delete it once the driver exits"):
+            service.delete(job.id)  # the registry says succeeded; the driver has not exited yet
+        service.launcher.status_of[resumed.submission_id] = DriverStatus("SUCCEEDED", True)
+        service.delete(job.id)
+        assert not store.exists(namespace_key(namespace))
+    finally:
+        store.close()
+    with pytest.raises(JobNotFound):
+        service.get(job.id)
+    assert service.launcher.forgotten == [f"qsgrpo-gone-{job.id}-1", f"qsgrpo-gone-{job.id}-2"]
+    assert service.list() == [] and _submit_to(service, f"/data/{job_id}").state == "queued"  # the out_dir is free
+
+
+def test_an_active_job_is_not_deleted_but_one_whose_driver_died_is(service):
+    queued, running = _submit(service), _submit(service)
+    service.registry.transition(running.id, ["queued"], "running")
+    for job in (queued, running):
+        with pytest.raises(JobConflict, match="cancel it and let it end before deleting it"):
+            service.delete(job.id)
+    assert {r.id for r in service.list()} == {queued.id, running.id}
+    service.launcher.status_of[running.submission_id] = DriverStatus("FAILED", True, "exit code -9")
+    service.delete(running.id)  # read as failed first (refresh), then removed
+    assert [r.id for r in service.list()] == [queued.id] and service.launcher.forgotten == [running.submission_id]
+
+
+def test_a_resume_that_lands_before_a_delete_wins_and_the_job_stays(service):
+    job = _submit(service, "contested")
+    service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "exit code 1")
+    assert service.get(job.id).state == "failed"
+    status = service.launcher.status
+
+    def status_after_a_concurrent_resume(submission_id, driver_pid=None):  # a POST .../resume in the gap
+        service.launcher.status = status
+        service.resume(job.id)
+        return status(submission_id, driver_pid)
+
+    service.launcher.status = status_after_a_concurrent_resume
+    with pytest.raises(JobConflict, match="changed state"):
+        service.delete(job.id)
+    kept = service.get(job.id)
+    assert (kept.state, kept.attempts) == ("queued", 2) and service.launcher.forgotten == []
 
 
 def test_a_failed_submission_records_the_job_failed(service):

@@ -1,5 +1,6 @@
 """RayJobLauncher against a Ray dashboard that hangs: status is "cannot tell", submit a LaunchError
-and stop a RayTimeout, each within its timeout; never a held API thread. The hanging dashboard is a socket that accepts connections and never answers (a
+and stop a RayTimeout, each within its timeout, and forgetting a deleted job's submissions gives up
+after one; never a held API thread. The hanging dashboard is a socket that accepts connections and never answers (a
 stopped head or a partitioned network looks the same to a client); Ray's job SDK is the real one."""
 from __future__ import annotations
 
@@ -44,3 +45,18 @@ def test_a_hanging_dashboard_fails_a_submission_and_a_stop_in_time():
         with pytest.raises(LaunchError, match="still waiting"):  # no fifth thread
             launcher.submit("job4", "qsgrpo-hung-job4-1", resume=False, name="hung")
         assert time.monotonic() - started < 0.2
+
+
+def test_a_hanging_dashboard_costs_forgetting_a_deleted_jobs_submissions_one_timeout(caplog):
+    with hung_dashboard(backlog=16) as address:
+        launcher = RayJobLauncher(address, {}, timeout_s=0.5, calls=4)
+        started = time.monotonic()
+        launcher.forget([f"qsgrpo-hung-job1-{n}" for n in (1, 2, 3)])  # never raises
+        elapsed = time.monotonic() - started
+        started = time.monotonic()
+        launcher.forget(["qsgrpo-hung-job2-1"])  # moments after a call gave up: not asked at all
+        again = time.monotonic() - started
+    assert 0.5 <= elapsed < 1.0, elapsed  # the first call gives up, and the rest are not asked
+    assert again < 0.2, again
+    assert "Ray job records of" in caplog.text and "did not answer in 0.5 s" in caplog.text
+    assert "did not answer moments ago" in caplog.text

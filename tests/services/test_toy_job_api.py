@@ -1,6 +1,6 @@
 """The README's toy job end to end through the service: POST it, poll it to completion on the
 local Ray cluster with the real training loop (`qsgrpo.run:run_training`, the service default),
-read its metrics series and its dashboard page.
+read its metrics series and its dashboard page, then delete it (its files stay).
 
 The API's data root starts with the session's tiny toy policy (`toy_cache`) where the job's
 default `policy.cache_dir` points, so the driver reuses it instead of building it again (about
@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import time
 
 import pytest
 
@@ -34,6 +35,11 @@ def test_toy_job_runs_to_completion_through_the_api(api_factory, toy_cache):
         done = api.wait_for_state(client, job_id, {"succeeded", "failed", "cancelled"}, timeout_s=540)
         series = client.get(f"/jobs/{job_id}/metrics").json()["series"]
         page = client.get(f"/jobs/{job_id}/dashboard")
+        deadline = time.monotonic() + 60
+        while (deleted := client.delete(f"/jobs/{job_id}")).status_code == 409:  # the driver still exiting
+            assert time.monotonic() < deadline, deleted.text
+            time.sleep(0.5)
+        gone = client.get(f"/jobs/{job_id}")
     assert done["state"] == "succeeded", done["error"]
     assert done["step"] == TOY_JOB["iterations"] and done["summary"]
     assert done["summary"]["warnings"] == []  # the toy budget holds the tiny policy's SFT responses
@@ -45,6 +51,8 @@ def test_toy_job_runs_to_completion_through_the_api(api_factory, toy_cache):
         # where every response scored 0 and the job trained nothing).
         assert entry["clip_ratio"] <= 0.5, entry
     assert page.status_code == 200 and page.text.count('data-series="reward_mean"') >= 1
-    # the driver found the policy where the job's relative cache_dir points, and built no other
+    assert deleted.status_code == 204 and gone.status_code == 404, deleted.text
+    # the driver found the policy where the job's relative cache_dir points, and built no other (and the
+    # delete left the files)
     assert sorted(api.data_root.rglob("manifest.json")) == [policy_cache / "tiny" / "manifest.json"]
     assert (policy_cache / "tiny" / "manifest.json").read_bytes() == given
