@@ -136,8 +136,8 @@ def resume_job(job_id: JobId, jobs: JobsDep) -> JobDetail:
                     responses={404: {"description": "No such job"},
                                409: {"description": "Queued or running, or its driver has not exited yet"}})
 def delete_job(job_id: JobId, jobs: JobsDep) -> Response:
-    """Remove a finished job's record, metrics, out_dir claim and buffer (`JobService.delete`); its
-    files stay on disk."""
+    """Remove a finished job: its record, metrics series, out_dir claim, high-quality buffer and the Ray
+    cluster's records of its submissions. Its files (the out_dir, the drivers' logs) stay on disk."""
     jobs.delete(job_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
