@@ -162,27 +162,7 @@ def test_failure_is_recorded_with_its_error(api):
     assert "fake_training.py" in failed["error"]  # with the traceback
 
 
-def test_a_deleted_job_leaves_the_ray_cluster_no_record_of_its_submissions(api, ray_head):
-    with api.client() as client:
-        job_id = _post(client, {"name": "fail-then-delete", "iterations": 3})
-        failed = api.wait_for_state(client, job_id, {"failed", "succeeded"})
-        assert client.post(f"/jobs/{job_id}/resume").status_code == 200  # a second attempt, failing again
-        done = api.wait_for_state(client, job_id, {"failed", "succeeded"})
-        submissions = [failed["submission_id"], done["submission_id"]]
-        for sid in submissions:
-            _ray_job_when_done(ray_head, sid)
-        deleted = client.delete(f"/jobs/{job_id}")
-        gone = client.get(f"/jobs/{job_id}")
-    assert submissions == [f"qsgrpo-fail-then-delete-{job_id}-{n}" for n in (1, 2)]
-    assert deleted.status_code == 204, deleted.text
-    assert gone.status_code == 404
-    for sid in submissions:
-        with pytest.raises(urllib.error.HTTPError) as missing:
-            _ray_job(ray_head, sid)
-        assert missing.value.code == 404
-
-
-def test_killed_driver_is_marked_failed_then_resumes_from_its_checkpoint(api):
+def test_killed_driver_is_marked_failed_then_resumes_from_its_checkpoint_and_is_deleted(api, ray_head):
     with api.client() as client:
         job_id = _post(client, {"name": "crash", "iterations": 25})
         running = api.wait_for_state(client, job_id, {"running"})
@@ -197,9 +177,21 @@ def test_killed_driver_is_marked_failed_then_resumes_from_its_checkpoint(api):
         assert client.post(f"/jobs/{job_id}/resume").status_code == 200
         done = api.wait_for_state(client, job_id, {"succeeded", "failed"})
         series = client.get(f"/jobs/{job_id}/metrics").json()["series"]
+        submissions = [failed["submission_id"], done["submission_id"]]
+        for sid in submissions:
+            _ray_job_when_done(ray_head, sid)
+        deleted = client.delete(f"/jobs/{job_id}")
+        gone = client.get(f"/jobs/{job_id}")
     assert done["state"] == "succeeded", done["error"]
     assert done["summary"]["resumed_from"] == checkpoint and done["error"] is None
     assert series == [_expected_entry(s) for s in range(1, 26)]
+    # DELETE /jobs/{id} removes the job, and Ray's records of both its submissions with it
+    assert submissions == [f"qsgrpo-crash-{job_id}-{n}" for n in (1, 2)]
+    assert deleted.status_code == 204 and gone.status_code == 404, deleted.text
+    for sid in submissions:
+        with pytest.raises(urllib.error.HTTPError) as missing:
+            _ray_job(ray_head, sid)
+        assert missing.value.code == 404
 
 
 def test_force_cancel_stops_a_running_driver_now(api, ray_head):
