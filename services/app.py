@@ -32,7 +32,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from services.launcher import JobConflict, JobService, LaunchError, make_launcher
+from services.launcher import ClusterUnavailable, JobConflict, JobService, LaunchError, NoLogs, make_launcher
 from services.registry import JobNotFound, JobRegistry
 from services.routes import OPEN_PATHS, UNAUTHORIZED, health_router, jobs_router, meta_router, token_matches
 from services.settings import Settings, get_settings
@@ -167,6 +167,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(JobNotFound, _error(404))
     app.add_exception_handler(JobConflict, _error(409))
     app.add_exception_handler(LaunchError, _error(503))
+    app.add_exception_handler(NoLogs, _error(404))
+    app.add_exception_handler(ClusterUnavailable, _error(503))
     app.add_exception_handler(redis.exceptions.ConnectionError, _registry_down)
     app.add_exception_handler(redis.exceptions.TimeoutError, _registry_down)
     return app

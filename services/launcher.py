@@ -17,6 +17,8 @@
   once it holds no run) and its high-quality buffer in Redis, in one registry step that checks the
   state again (a resume that came first wins: a conflict); then the launcher forgets every attempt's
   submission (Ray deletes its job records). Files on disk stay: the out_dir and the drivers' logs.
+- logs: the tail of an attempt's driver log, from the launcher (Ray's job log, or the subprocess
+  launcher's file); NoLogs (404) where there is none, ClusterUnavailable (503) where Ray cannot tell.
 - refresh: a job the registry calls active whose driver the launcher reports finished (killed,
   crashed before recording a result) is marked `failed` (or `cancelled` if a cancel was asked for),
   so a dead driver never leaves a job `running` forever. So is a `running` job whose submission
@@ -56,6 +58,7 @@ from services.settings import Settings
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 RESUMABLE_STATES = frozenset({"failed", "cancelled"})
+LOG_TAIL_BYTES = 65_536  # of a driver log, unless a request asks for another tail
 log = logging.getLogger(__name__)
 
 
@@ -65,6 +68,17 @@ class JobConflict(Exception):
 
 class LaunchError(Exception):
     """The launcher could not start the job's driver."""
+
+
+class NoLogs(LookupError):
+    """No driver log for the attempt asked about (never launched, or unknown to the launcher)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+class ClusterUnavailable(Exception):
+    """The cluster did not answer a question about a submission (or answered with an error)."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +104,14 @@ class Launcher(Protocol):
     def forget(self, submission_ids: list[str]) -> None:
         """Drop what the launcher keeps of these finished submissions (a deleted job's); never raises."""
 
+    def logs(self, submission_id: str, tail_bytes: int) -> str:
+        """The last `tail_bytes` of the submission's driver log, as UTF-8 text (a character the cut
+        splits is replaced); NoLogs if there is none, ClusterUnavailable if the cluster cannot tell."""
+
+
+def log_tail(data: bytes, tail_bytes: int) -> str:
+    return data[-tail_bytes:].decode("utf-8", "replace")
+
 
 def driver_command(job_id: str, submission_id: str, resume: bool) -> list[str]:
     return ["python", "-m", "services.driver", "--job-id", job_id, "--submission-id", submission_id,
@@ -109,7 +131,7 @@ def subprocess_env(env: dict[str, str]) -> dict[str, str]:
     return {**{k: v for k, v in os.environ.items() if k != "QSGRPO_API_TOKEN"}, **env}
 
 
-class RayTimeout(Exception):
+class RayTimeout(ClusterUnavailable):
     """The Ray dashboard did not answer a job-SDK call in time (or earlier calls still wait)."""
 
 
@@ -200,7 +222,7 @@ class RayJobLauncher:
             log.warning("Ray job status unavailable: %s", exc)
             return None
         except Exception as exc:
-            if isinstance(exc, RuntimeError) and "status code 404" in str(exc):  # the SDK's "does not exist"
+            if _no_record(exc):
                 return DriverStatus(UNKNOWN, False, f"the Ray cluster at {self._address} has no record of "
                                                     f"submission {submission_id} (was its head restarted?)")
             log.warning("Ray job status for %s unavailable: %s", submission_id, exc)  # unreachable: cannot tell
@@ -224,8 +246,28 @@ class RayJobLauncher:
                 log.warning("Ray job records of %s left: %s", submission_ids, exc)
                 return
             except Exception as exc:
-                if not (isinstance(exc, RuntimeError) and "status code 404" in str(exc)):
+                if not _no_record(exc):
                     log.warning("could not delete Ray job %s: %s", sid, exc)
+
+    def logs(self, submission_id: str, tail_bytes: int) -> str:
+        """Ray's log of the submission (`get_job_logs`: the whole log, cut here to its tail)."""
+        try:
+            text = self._call(f"logs of {submission_id}", lambda: self._jobs().get_job_logs(submission_id))
+        except RayTimeout:
+            raise
+        except Exception as exc:
+            if _no_record(exc):
+                raise NoLogs(f"the Ray cluster at {self._address} has no record of submission {submission_id} "
+                             "(was its head restarted?)") from None
+            self._client = None
+            raise ClusterUnavailable(f"logs of {submission_id} from the Ray dashboard at {self._address}: "
+                                     f"{exc}") from exc
+        return log_tail(text.encode("utf-8", "replace"), tail_bytes)
+
+
+def _no_record(exc: Exception) -> bool:
+    """Whether a job-SDK error is its "does not exist" (an HTTP 404 from the dashboard)."""
+    return isinstance(exc, RuntimeError) and "status code 404" in str(exc)
 
 
 def is_driver(pid: int) -> bool:
@@ -315,6 +357,16 @@ class SubprocessLauncher:
         """Drop the process handles; the logs stay in `log_dir`, as Ray keeps its jobs' logs."""
         for sid in submission_ids:
             self._procs.pop(sid, None)
+
+    def logs(self, submission_id: str, tail_bytes: int) -> str:
+        """The tail of `log_dir/<submission>.log`, read from its end (a log may grow long)."""
+        try:
+            with open(self._log_dir / f"{submission_id}.log", "rb") as log_file:
+                size = log_file.seek(0, os.SEEK_END)
+                log_file.seek(max(0, size - tail_bytes))
+                return log_tail(log_file.read(tail_bytes), tail_bytes)
+        except FileNotFoundError:
+            raise NoLogs(f"no driver log for submission {submission_id} in {self._log_dir}") from None
 
 
 def make_launcher(settings: Settings) -> Launcher:
@@ -446,6 +498,17 @@ class JobService:
         if not self.registry.delete(job_id, TERMINAL_STATES, out_dir=record.config.get("out_dir"), keys=keys):
             raise JobConflict(f"job {job_id} changed state; try again")
         self.launcher.forget([submission_id(record, attempt) for attempt in range(1, record.attempts + 1)])
+
+    def logs(self, job_id: str, attempt: int | None = None, tail_bytes: int = LOG_TAIL_BYTES) -> str:
+        """The tail of attempt `attempt`'s driver log (default: the latest attempt's); NoLogs if the job
+        has no such attempt or its launcher no log of it."""
+        record = self.registry.get(job_id)
+        if record.attempts == 0:
+            raise NoLogs(f"job {job_id} has not been launched")
+        attempt = attempt or record.attempts
+        if attempt > record.attempts:
+            raise NoLogs(f"job {job_id} has {record.attempts} attempt(s), not {attempt}")
+        return self.launcher.logs(submission_id(record, attempt), tail_bytes)
 
     def resume(self, job_id: str) -> JobRecord:
         record = self.get(job_id)

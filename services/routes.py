@@ -16,12 +16,12 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from qsgrpo.config import JobConfig
 from services.dashboard import render_dashboard
-from services.launcher import JobService
+from services.launcher import LOG_TAIL_BYTES, JobService
 from services.paths import confine_job_config, out_dir_taken
 from services.registry import OutDirTaken, new_job_id
 from services.schemas import Health, JobCreated, JobDetail, JobList, JobSummary, Liveness, MetricsSeries
@@ -140,6 +140,19 @@ def delete_job(job_id: JobId, jobs: JobsDep) -> Response:
     cluster's records of its submissions. Its files (the out_dir, the drivers' logs) stay on disk."""
     jobs.delete(job_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+MAX_LOG_TAIL = 1 << 20  # bytes of a driver log one request returns at most
+Attempt = Annotated[int | None, Query(ge=1, le=10**6, description="Attempt (default: the latest).")]
+Tail = Annotated[int, Query(ge=1, le=MAX_LOG_TAIL, description="Bytes from the log's end.")]
+
+
+@jobs_router.get("/{job_id}/logs", response_class=PlainTextResponse,
+                 responses={404: {"description": "No such job, no such attempt, or no log of it"},
+                            503: {"description": "The Ray cluster did not answer"}})
+def job_logs(job_id: JobId, jobs: JobsDep, attempt: Attempt = None, tail: Tail = LOG_TAIL_BYTES) -> PlainTextResponse:
+    """The end of an attempt's driver log (Ray's job log, or the subprocess launcher's log file)."""
+    return PlainTextResponse(jobs.logs(job_id, attempt, tail))
 
 
 @jobs_router.get("/{job_id}/dashboard", response_class=HTMLResponse, responses={404: {"description": "No such job"}})

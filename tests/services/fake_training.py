@@ -8,6 +8,7 @@ should_stop() is checked between iterations (cancel returns {"state": "cancelled
 its on_iteration as in the real loop, and `resume=True` continues after it, calling `on_resume(step)`
 first. Iteration time: FAKE_TRAINING_ITER_S seconds (default 0.2).
 A job whose name starts with "fail" raises at step 2. Metrics of step s are `expected_metrics(s)`.
+Each step prints `fake training: step s` (what GET /jobs/{id}/logs shows of the driver).
 """
 from __future__ import annotations
 
@@ -51,6 +52,7 @@ def run_training(config, *, resume=False, on_iteration=None, should_stop=None, o
         # metrics were never recorded.
         if on_iteration is not None:
             on_iteration(step, expected_metrics(step))
+        print(f"fake training: step {step}", flush=True)
         # atomically, as the real loop writes its files: a driver SIGKILLed mid-write left an empty one
         write_atomic(checkpoint, json.dumps({"step": step}))
     return {"state": "succeeded", "steps": config.iterations, "resumed_from": start, "pid": os.getpid()}

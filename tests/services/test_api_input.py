@@ -282,7 +282,9 @@ def test_unreachable_ray_cluster_is_503_and_the_job_is_recorded_failed(live):
         failed = [j for j in jobs if j["name"] == "no-cluster"]
         assert len(failed) == 1 and failed[0]["state"] == "failed"
         detail = client.get(f"/jobs/{failed[0]['id']}").json()
+        logs = client.get(f"/jobs/{failed[0]['id']}/logs")  # the cluster cannot be asked either
     assert "Ray job submission" in detail["error"]
+    assert logs.status_code == 503 and "from the Ray dashboard at" in logs.json()["detail"], logs.text
     assert detail["config"]["out_dir"] == os.path.join(str(live.data_root), "jobs", failed[0]["id"])
 
 
@@ -349,11 +351,19 @@ def test_subprocess_launcher_runs_and_cancels_jobs_without_ray(api_factory):
         cancelled = local.wait_for_state(client, long_id, {"cancelled", "failed", "succeeded"}, timeout_s=30)
         series = client.get(f"/jobs/{done_id}/metrics").json()["series"]
         conflict = client.post(f"/jobs/{done_id}/cancel")  # a finished job: a state conflict, 409
+        logs = {"all": client.get(f"/jobs/{done_id}/logs"), "tail": client.get(f"/jobs/{done_id}/logs?tail=7"),
+                "attempt 2": client.get(f"/jobs/{done_id}/logs?attempt=2"),
+                "too long": client.get(f"/jobs/{done_id}/logs?tail={(1 << 20) + 1}")}
     assert done["state"] == "succeeded", done["error"]
     assert [e["step"] for e in series] == [1, 2, 3] and done["submission_id"] == f"qsgrpo-no-ray-{done_id}-1"
     assert cancelled["state"] == "cancelled" and cancelled["step"] < 500
     assert conflict.status_code == 409, conflict.text
-    assert (local.data_root / "logs" / f"{done['submission_id']}.log").exists()
+    log_file = local.data_root / "logs" / f"{done['submission_id']}.log"
+    assert logs["all"].status_code == 200 and logs["all"].headers["content-type"].startswith("text/plain")
+    assert logs["all"].text == log_file.read_text() and "fake training: step 3\n" in logs["all"].text
+    assert logs["tail"].text == log_file.read_text()[-7:] == "step 3\n"
+    assert logs["attempt 2"].status_code == 404 and "1 attempt(s), not 2" in logs["attempt 2"].json()["detail"]
+    assert _locs(logs["too long"]) == [("query", "tail")]
     for pid in (done["driver_pid"], cancelled["driver_pid"]):  # reaped, not left as zombies of the API
         deadline = time.monotonic() + 10
         while os.path.exists(f"/proc/{pid}"):

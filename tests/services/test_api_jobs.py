@@ -61,6 +61,8 @@ def test_job_runs_to_completion_on_ray(api, ray_head):
         done = api.wait_for_state(client, job_id, {"succeeded", "failed", "cancelled"})
         series = client.get(f"/jobs/{job_id}/metrics").json()["series"]
         listed = client.get("/jobs").json()["jobs"]
+        _ray_job_when_done(ray_head, done["submission_id"])
+        logs = client.get(f"/jobs/{job_id}/logs")  # Ray's job log
     assert done["state"] == "succeeded", done["error"]
     assert done["step"] == 4 and done["metrics"] == _expected_entry(4)
     assert done["summary"]["state"] == "succeeded" and done["summary"]["resumed_from"] == 0
@@ -74,6 +76,7 @@ def test_job_runs_to_completion_on_ray(api, ray_head):
     assert ray_job["status"] == "SUCCEEDED"
     assert ray_job["metadata"] == {"qsgrpo_job_id": job_id, "job_name": "happy", "resume": "false"}
     assert "services.driver --job-id " + job_id in ray_job["entrypoint"]
+    assert logs.status_code == 200 and "fake training: step 4\n" in logs.text, logs.text[-2000:]
 
 
 def test_metrics_reach_ray_and_the_dashboard_page(api, ray_head):

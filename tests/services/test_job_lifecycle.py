@@ -11,7 +11,7 @@ import redis
 
 from buffer.redis_buffer import namespace_key
 from qsgrpo.config import JobConfig
-from services.launcher import RESUMABLE_STATES, DriverStatus, JobConflict, JobService, LaunchError
+from services.launcher import RESUMABLE_STATES, DriverStatus, JobConflict, JobService, LaunchError, NoLogs
 from services.registry import JobNotFound, JobRegistry
 
 
@@ -39,6 +39,9 @@ class ScriptedLauncher:
 
     def forget(self, submission_ids):
         self.forgotten += submission_ids
+
+    def logs(self, submission_id, tail_bytes):
+        return f"log of {submission_id}"[-tail_bytes:]
 
 
 @pytest.fixture
@@ -149,6 +152,23 @@ def test_a_resume_that_lands_before_a_delete_wins_and_the_job_stays(service):
         service.delete(job.id)
     kept = service.get(job.id)
     assert (kept.state, kept.attempts) == ("queued", 2) and service.launcher.forgotten == []
+
+
+def test_logs_are_the_latest_attempts_unless_another_is_named(service):
+    job = _submit(service, "logged")
+    service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "exit code 1")
+    service.get(job.id)
+    service.resume(job.id)
+    assert service.logs(job.id) == f"log of qsgrpo-logged-{job.id}-2"
+    assert service.logs(job.id, attempt=1) == f"log of qsgrpo-logged-{job.id}-1"
+    assert service.logs(job.id, attempt=1, tail_bytes=3) == f"{job.id[-1]}-1"
+    with pytest.raises(NoLogs, match="has 2 attempt\\(s\\), not 3"):
+        service.logs(job.id, attempt=3)
+    unlaunched = service.registry.create({}, "unlaunched", 1)
+    with pytest.raises(NoLogs, match="has not been launched"):
+        service.logs(unlaunched.id)
+    with pytest.raises(JobNotFound):
+        service.logs("0123456789ab")
 
 
 def test_a_failed_submission_records_the_job_failed(service):

@@ -1,14 +1,17 @@
 """RayJobLauncher against a Ray dashboard that hangs: status is "cannot tell", submit a LaunchError
 and stop a RayTimeout, each within its timeout, and forgetting a deleted job's submissions gives up
-after one; never a held API thread. The hanging dashboard is a socket that accepts connections and never answers (a
-stopped head or a partitioned network looks the same to a client); Ray's job SDK is the real one."""
+after one, as a log's request does; never a held API thread. The hanging dashboard is a socket that
+accepts connections and never answers (a stopped head or a partitioned network looks the same to a
+client); Ray's job SDK is the real one. A dashboard that refuses connections is ClusterUnavailable
+for a log."""
 from __future__ import annotations
 
+import socket
 import time
 
 import pytest
 
-from services.launcher import LaunchError, RayJobLauncher, RayTimeout
+from services.launcher import ClusterUnavailable, LaunchError, RayJobLauncher, RayTimeout
 from tests.services.hung_dashboard import hung_dashboard
 
 
@@ -60,3 +63,17 @@ def test_a_hanging_dashboard_costs_forgetting_a_deleted_jobs_submissions_one_tim
     assert again < 0.2, again
     assert "Ray job records of" in caplog.text and "did not answer in 0.5 s" in caplog.text
     assert "did not answer moments ago" in caplog.text
+
+
+def test_a_hanging_dashboard_is_a_timeout_for_a_log_and_an_unreachable_one_cluster_unavailable():
+    with hung_dashboard(backlog=16) as address:
+        launcher = RayJobLauncher(address, {}, timeout_s=0.5, calls=4)
+        started = time.monotonic()
+        with pytest.raises(RayTimeout, match="did not answer in 0.5 s"):
+            launcher.logs("qsgrpo-hung-job1-1", 100)
+        assert time.monotonic() - started < 3.0
+    with socket.socket() as unused:
+        unused.bind(("127.0.0.1", 0))
+        nobody = f"http://127.0.0.1:{unused.getsockname()[1]}"  # bound, not listening: refused
+        with pytest.raises(ClusterUnavailable, match="logs of qsgrpo-none-1"):
+            RayJobLauncher(nobody, {}, timeout_s=5).logs("qsgrpo-none-1", 100)
