@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
-import time
 from collections import Counter
 
 import pytest
@@ -57,11 +55,8 @@ def fuzz_api(api_factory):
         for ids, names in ((SEEDED, ("seed-ok", "fail-seed")), (DOOMED, ("doom-ok", "fail-doom"))):
             ids += [client.post("/jobs", json={"name": name, "iterations": 1}).json()["id"] for name in names]
         for job_id in SEEDED + DOOMED:
-            pid = api.wait_for_state(client, job_id, {"succeeded", "failed"}, timeout_s=60)["driver_pid"]
-            deadline = time.monotonic() + 30
-            while os.path.exists(f"/proc/{pid}"):  # exited: a delete is not refused for a driver still exiting
-                assert time.monotonic() < deadline, f"driver {pid} of job {job_id} still running"
-                time.sleep(0.1)
+            # exited too, so that a delete is not refused for a driver still exiting
+            api.wait_exited(api.wait_for_state(client, job_id, {"succeeded", "failed"}, timeout_s=60)["driver_pid"])
     return api
 
 

@@ -46,6 +46,25 @@ class Api:
     def stop(self) -> None:
         self.child.stop(timeout_s=10)
 
+    @staticmethod
+    def wait_exited(pid: int, timeout_s: float = 30.0) -> None:
+        """Until process `pid` (a driver) is gone: exited, and reaped rather than left a zombie."""
+        deadline = time.monotonic() + timeout_s
+        while os.path.exists(f"/proc/{pid}"):
+            assert time.monotonic() < deadline, open(f"/proc/{pid}/status").read().splitlines()[:3]
+            time.sleep(0.1)
+
+    @staticmethod
+    def delete_job(client: httpx.Client, job_id: str, timeout_s: float = 60.0) -> httpx.Response:
+        """DELETE /jobs/{id}, asked again while the answer is the 409 of a driver still exiting after its
+        job's end; the last reply."""
+        deadline = time.monotonic() + timeout_s
+        while (reply := client.delete(f"/jobs/{job_id}")).status_code == 409:
+            assert "delete it once the driver exits" in reply.json()["detail"] and time.monotonic() < deadline, \
+                reply.text
+            time.sleep(0.2)
+        return reply
+
     def wait_for_state(self, client: httpx.Client, job_id: str, states: set[str], timeout_s: float = 90.0) -> dict:
         """Poll GET /jobs/{id} until its state is one of `states`; the last body otherwise fails the test."""
         deadline = time.monotonic() + timeout_s

@@ -360,15 +360,13 @@ def test_subprocess_launcher_runs_and_cancels_jobs_without_ray(api_factory):
     assert conflict.status_code == 409, conflict.text
     log_file = local.data_root / "logs" / f"{done['submission_id']}.log"
     assert logs["all"].status_code == 200 and logs["all"].headers["content-type"].startswith("text/plain")
-    assert logs["all"].text == log_file.read_text() and "fake training: step 3\n" in logs["all"].text
-    assert logs["tail"].text == log_file.read_text()[-7:] == "step 3\n"
+    written = log_file.read_text()
+    assert logs["all"].text == written and "fake training: step 3\n" in written
+    assert logs["tail"].text == written[-7:] == "step 3\n"
     assert logs["attempt 2"].status_code == 404 and "1 attempt(s), not 2" in logs["attempt 2"].json()["detail"]
     assert _locs(logs["too long"]) == [("query", "tail")]
     for pid in (done["driver_pid"], cancelled["driver_pid"]):  # reaped, not left as zombies of the API
-        deadline = time.monotonic() + 10
-        while os.path.exists(f"/proc/{pid}"):
-            assert time.monotonic() < deadline, open(f"/proc/{pid}/status").read().splitlines()[:3]
-            time.sleep(0.1)
+        local.wait_exited(pid, timeout_s=10)
 
 
 def test_a_finished_job_is_deleted_through_the_api_and_its_out_dir_given_to_a_new_job(api_factory, redis_server):
@@ -382,10 +380,7 @@ def test_a_finished_job_is_deleted_through_the_api_and_its_out_dir_given_to_a_ne
         local.wait_for_state(client, long_id, {"running"}, timeout_s=60)
         store.hset(namespace_key(f"job-{job_id}"), "sample-1", "{}")  # as a rollout would have
         refused = {"running": client.delete(f"/jobs/{long_id}"), "out_dir taken": client.post("/jobs", json=body)}
-        deadline = time.monotonic() + 30
-        while (deleted := client.delete(f"/jobs/{job_id}")).status_code == 409:  # its driver still exiting
-            assert "delete it once the driver exits" in deleted.json()["detail"] and time.monotonic() < deadline
-            time.sleep(0.1)
+        deleted = local.delete_job(client, job_id, timeout_s=30)
         gone = [client.get(f"/jobs/{job_id}"), client.get(f"/jobs/{job_id}/metrics"), client.delete(f"/jobs/{job_id}")]
         listed = [j["id"] for j in client.get("/jobs").json()["jobs"]]
         again = client.post("/jobs", json=body)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 import shutil
-import time
 
 import pytest
 
@@ -35,10 +34,7 @@ def test_toy_job_runs_to_completion_through_the_api(api_factory, toy_cache):
         done = api.wait_for_state(client, job_id, {"succeeded", "failed", "cancelled"}, timeout_s=540)
         series = client.get(f"/jobs/{job_id}/metrics").json()["series"]
         page = client.get(f"/jobs/{job_id}/dashboard")
-        deadline = time.monotonic() + 60
-        while (deleted := client.delete(f"/jobs/{job_id}")).status_code == 409:  # the driver still exiting
-            assert time.monotonic() < deadline, deleted.text
-            time.sleep(0.5)
+        deleted = api.delete_job(client, job_id)
         gone = client.get(f"/jobs/{job_id}")
     assert done["state"] == "succeeded", done["error"]
     assert done["step"] == TOY_JOB["iterations"] and done["summary"]
