@@ -16,8 +16,10 @@ token auth on, nothing reaches it without the token.
 from __future__ import annotations
 
 import argparse
+import http.client
 import json
 import os
+import random
 import secrets
 import shutil
 import signal
@@ -43,8 +45,41 @@ TOY_JOB = {"name": "toy", "iterations": 2, "evaluate": False, "policy": {"preset
 VENV_BIN = str(Path(sys.executable).parent)
 
 
+# Where `free_port` chooses: above Ray's worker ports (its default --min/--max-worker-port, 10002-19999)
+# and below the kernel's ephemeral range, from which every bind to port 0 and every outgoing
+# connection takes its port. A port handed out by binding port 0 came from that range, and in the
+# moment before its caller bound it, another process could take it (found with two pytest workers:
+# an API started on such a port met another process's gRPC server there).
+FREE_PORT_LOW = 20_000
+_port_choice = random.Random()  # seeded from os.urandom in each process, whatever seeds `random`
+
+
+def ephemeral_port_low() -> int:
+    """The first port of the kernel's ephemeral range (Linux's default where it cannot be read)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32_768
+
+
+def _bindable(port: int) -> bool:
+    with socket.socket() as sock:
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
 def free_port(avoid: frozenset[int] = RESERVED_PORTS) -> int:
-    """A free TCP port on 127.0.0.1 that is not one of the well-known ports in `avoid`."""
+    """A free TCP port on 127.0.0.1 that is not one of the well-known ports in `avoid`: one at random
+    between FREE_PORT_LOW and the ephemeral range (see above), or, where that range starts too low to
+    leave room, one the kernel hands out."""
+    high = ephemeral_port_low()
+    for _ in range(1000 if high - FREE_PORT_LOW >= 1000 else 0):
+        port = _port_choice.randrange(FREE_PORT_LOW, high)
+        if port not in avoid and _bindable(port):
+            return port
     while True:
         with socket.socket() as sock:
             sock.bind(("127.0.0.1", 0))
@@ -120,10 +155,12 @@ def wait_until(ready: Callable[[], bool], child: Child, timeout_s: float, log_pa
 
 
 def http_ok(url: str, headers: dict[str, str] | None = None) -> bool:
+    """Whether `url` answers 200; anything else is not ready, a reply that is not HTTP included (another
+    process on the port: the child then fails to bind it and `wait_until` reports its exit)."""
     try:
         with urllib.request.urlopen(urllib.request.Request(url, headers=headers or {}), timeout=2) as reply:
             return reply.status == 200
-    except (urllib.error.URLError, OSError):
+    except (urllib.error.URLError, OSError, http.client.HTTPException):
         return False
 
 

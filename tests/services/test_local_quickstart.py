@@ -206,3 +206,43 @@ def test_stop_all_stops_newest_first_and_the_defaults_are_the_documented_ports()
     assert order == ["api", "ray", "redis"]
     args = local._parse([])
     assert (args.api_port, args.dashboard_port) == (8000, 8265)  # README's quick start
+
+
+def test_free_ports_lie_between_rays_worker_ports_and_the_ephemeral_range_and_are_free():
+    """services/local.py, FREE_PORT_LOW: a port a bind to port 0 hands out comes from the kernel's
+    ephemeral range, where any other process's bind to port 0 (Ray's by the dozen) or outgoing
+    connection can take it before the caller binds it; under two pytest workers an API so started met
+    another process's gRPC server on its port."""
+    from services.local import FREE_PORT_LOW, RESERVED_PORTS, ephemeral_port_low
+
+    high = ephemeral_port_low()
+    with socket.socket() as held:  # one taken: never handed out
+        held.bind(("127.0.0.1", FREE_PORT_LOW))
+        held.listen()
+        ports = [free_port(avoid=RESERVED_PORTS | {FREE_PORT_LOW + 1}) for _ in range(200)]
+    assert all(FREE_PORT_LOW <= p < high for p in ports), (high, sorted(ports)[:3], sorted(ports)[-3:])
+    assert not {FREE_PORT_LOW, FREE_PORT_LOW + 1} & set(ports)
+    assert len(set(ports)) > 150  # chosen at random, not one after another from one start
+    for port in ports[:20]:
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", port))  # free when handed out
+
+
+def test_a_reply_that_is_not_http_is_not_ready_rather_than_an_error():
+    from services.local import http_ok
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        port = server.getsockname()[1]
+
+        def answer_binary() -> None:  # a gRPC server's bytes, as the API's readiness probe once met
+            conn, _ = server.accept()
+            with conn:
+                conn.recv(1024)
+                conn.sendall(b"\x00\x00\x12\x04\x00\x00\x00\x00\x00\xfe\xff\x00\x03")
+
+        thread = threading.Thread(target=answer_binary, daemon=True)
+        thread.start()
+        assert http_ok(f"http://127.0.0.1:{port}/healthz") is False
+        thread.join(timeout=5)
