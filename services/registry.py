@@ -4,7 +4,8 @@ Everything the API reports lives here, not in the API process, so an API restart
 durability across Redis restarts comes from the server's AOF. Values are JSON, never pickle.
 
 Layout (`P` = the configured prefix, default `qsgrpo`):
-- `P:job:<id>`          hash, one JSON value per `JobRecord` field (plus `_op`, see below);
+- `P:job:<id>`          hash, one JSON value per `JobRecord` field, plus `_op` (see below) and
+                        `_claims`, the out_dir and build directory it claimed;
 - `P:job:<id>:metrics`  hash, field = iteration step, value = that iteration's metrics JSON, so a
                         resumed job that replays a step overwrites it instead of duplicating it;
 - `P:job:<id>:deleted`  the operation id of the `delete` that removed the job, for an hour (a retry
@@ -19,7 +20,8 @@ Layout (`P` = the configured prefix, default `qsgrpo`):
 - `P:out_dirs:index`    sorted set of the claimed out_dirs (all score 0), for the lexical range
                         that finds one inside a new out_dir without reading every claim;
 - `P:builds`            hash, field = a toy policy build directory (`<cache_dir>/<preset>`, absolute)
-                        a job builds into, value = the first such job: a build replaces that
+                        a job builds into, value = the first such job (once that job is deleted,
+                        the earliest other; freed with the last): a build replaces that
                         directory whole, and a job clears its out_dir's checkpoints, so no out_dir
                         and build directory may meet (be one, or one inside the other; a build's
                         lock file and temporary directory beside it count as its), nor two build
@@ -37,7 +39,8 @@ Every other write to an existing job (`update`, `record_iteration`, `drop_steps_
 script too (`_WRITE_LUA`) that writes only if the job's hash exists, so a job removed meanwhile is
 never re-created as a partial hash that no read decodes, however the calls interleave. `delete`
 removes a job (in the states its caller allows) with its series, its listing entry, its out_dir
-claim and the keys its caller names, in one script too.
+claim, its build claim (which passes to another job on that build) and the keys its caller names,
+in one script too.
 
 Connection errors and timeouts are retried with bounded exponential backoff (redis-py's own retry
 is switched off so this is the only policy); every write but `transition` and `delete` is an
@@ -117,28 +120,69 @@ return 1
 """
 
 
+# What the job hash `job` claimed: its out_dir and its toy build directory, or nil for none. A job
+# registered since they were recorded holds them in `_claims` (JSON [out_dir, build dir], "" for
+# none; `_CREATE_LUA`); one from before has them from its config: its `out_dir`, and
+# `<policy.cache_dir>/<policy.preset>` where it builds the toy policy (no `model_path`), as
+# `PolicyConfig.build_dir` does (a stored config's paths are resolved).
+_CLAIMED_LUA = """
+local function claimed(job)
+  local ok, dirs = pcall(cjson.decode, redis.call('HGET', job, '_claims') or 'null')
+  if ok and type(dirs) == 'table' then
+    return dirs[1] ~= '' and dirs[1] or nil, dirs[2] ~= '' and dirs[2] or nil
+  end
+  local parsed, config = pcall(cjson.decode, redis.call('HGET', job, 'config') or 'null')
+  if not parsed or type(config) ~= 'table' then return nil, nil end
+  local out, build, policy = config['out_dir'], nil, config['policy']
+  if type(policy) == 'table' and (policy['model_path'] == nil or policy['model_path'] == cjson.null)
+      and type(policy['cache_dir']) == 'string' and type(policy['preset']) == 'string' then
+    build = policy['cache_dir'] .. '/' .. policy['preset']
+  end
+  return type(out) == 'string' and out or nil, build
+end
+"""
+
 # KEYS[1] = job hash, KEYS[2] = its metrics series, KEYS[3] = the job index, KEYS[4] = out_dir claims,
-# KEYS[5] = their lexical index, KEYS[6] = the job's deletion mark, then further keys that go with the
-# job (its buffer's hash); ARGV = op id, the mark's lifetime in seconds, job id, the job's out_dir (""
-# for none), then the states (JSON) the job may be in. The out_dir's claim is freed only if it is the
-# job's. Returns 1 once removed (also when this op removed it on a try whose reply was lost: the mark
-# holds the op id), 0 (and nothing removed) if the job is in none of those states, -1 if it is missing.
-_DELETE_LUA = """
+# KEYS[5] = their lexical index, KEYS[6] = the job's deletion mark, KEYS[7] = toy-build claims,
+# KEYS[8] = their lexical index, then further keys that go with the job (its buffer's hash); ARGV = op
+# id, the mark's lifetime in seconds, job id, then the states (JSON) the job may be in. The claims
+# freed are the job's own (`claimed`): its out_dir's, and its build directory's unless another job
+# builds there, which then holds it (the earliest registered). Returns 1 once removed (also when this
+# op removed it on a try whose reply was lost: the mark holds the op id), 0 (and nothing removed) if
+# the job is in none of those states, -1 if it is missing.
+_DELETE_LUA = _CLAIMED_LUA + """
+local id = ARGV[3]
 if redis.call('GET', KEYS[6]) == ARGV[1] then return 1 end
 if redis.call('EXISTS', KEYS[1]) == 0 then return -1 end
 local state = redis.call('HGET', KEYS[1], 'state')
 local allowed = false
-for i = 5, #ARGV do
+for i = 4, #ARGV do
   if ARGV[i] == state then allowed = true end
 end
 if not allowed then return 0 end
-if ARGV[4] ~= '' and redis.call('HGET', KEYS[4], ARGV[4]) == ARGV[3] then
-  redis.call('HDEL', KEYS[4], ARGV[4])
-  redis.call('ZREM', KEYS[5], ARGV[4])
+local out, build = claimed(KEYS[1])
+if out and redis.call('HGET', KEYS[4], out) == id then
+  redis.call('HDEL', KEYS[4], out)
+  redis.call('ZREM', KEYS[5], out)
 end
-redis.call('ZREM', KEYS[3], ARGV[3])
+if build and redis.call('HGET', KEYS[7], build) == id then
+  local prefix, heir = string.match(KEYS[1], '^(.*):job:[^:]*$'), nil
+  for _, job in ipairs(redis.call('ZRANGE', KEYS[3], 0, -1)) do
+    if job ~= id and select(2, claimed(prefix .. ':job:' .. job)) == build then
+      heir = job
+      break
+    end
+  end
+  if heir then
+    redis.call('HSET', KEYS[7], build, heir)
+  else
+    redis.call('HDEL', KEYS[7], build)
+    redis.call('ZREM', KEYS[8], build)
+  end
+end
+redis.call('ZREM', KEYS[3], id)
 redis.call('DEL', KEYS[1], KEYS[2])
-for i = 7, #KEYS do redis.call('DEL', KEYS[i]) end
+for i = 9, #KEYS do redis.call('DEL', KEYS[i]) end
 redis.call('SET', KEYS[6], ARGV[1], 'EX', ARGV[2])
 return 1
 """
@@ -200,9 +244,10 @@ def new_job_id() -> str:
 # - "build_meets_out_dir": the new build directory is, holds or lies inside another job's out_dir;
 # - "build_in_build": it lies inside, or holds, another build directory (one may be shared, not nested).
 # A member whose claim was freed with HDEL is dropped from its index when met; an index missing
-# beside claims (made before it) is rebuilt. A build claim keeps the first job that named it; the
-# builds of jobs registered before build claims existed are claimed once, from their configs.
-_CREATE_LUA = """
+# beside claims (made before it) is rebuilt. A build claim keeps the first job that named it (until
+# `_DELETE_LUA` removes that job); the builds of jobs registered before build claims existed are
+# claimed once, from their configs. The job's hash records what it claimed (`_claims`).
+_CREATE_LUA = _CLAIMED_LUA + """
 local id, new, build = ARGV[1], ARGV[3], ARGV[4]
 local function parent(path) return string.match(path, '^(.*)/[^/]*$') or '' end
 local function after(text)  -- the least string greater than every string that starts with `text`
@@ -245,12 +290,8 @@ if new == '' and build == '' then
 elseif redis.call('EXISTS', KEYS[7]) == 0 then
   local prefix = string.match(KEYS[1], '^(.*):job:[^:]*$')
   for _, job in ipairs(redis.call('ZRANGE', KEYS[2], 0, -1)) do
-    local raw = redis.call('HGET', prefix .. ':job:' .. job, 'config')
-    local ok, config = pcall(cjson.decode, raw or 'null')
-    local policy = ok and type(config) == 'table' and config['policy'] or nil
-    if type(policy) == 'table' and (policy['model_path'] == nil or policy['model_path'] == cjson.null)
-        and type(policy['cache_dir']) == 'string' and type(policy['preset']) == 'string' then
-      local dir = policy['cache_dir'] .. '/' .. policy['preset']
+    local _, dir = claimed(prefix .. ':job:' .. job)
+    if dir then
       redis.call('HSETNX', KEYS[5], dir, job)
       redis.call('ZADD', KEYS[6], 0, dir)
     end
@@ -296,6 +337,7 @@ if build ~= '' then
   redis.call('HSETNX', KEYS[5], build, id)
   redis.call('ZADD', KEYS[6], 0, build)
 end
+redis.call('HSET', KEYS[1], '_claims', cjson.encode({new, build}))
 for i = 5, #ARGV, 2 do
   redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1])
 end
@@ -417,7 +459,8 @@ class JobRegistry:
     @staticmethod
     def _decode(raw: dict) -> JobRecord:
         fields = {_text(k): _text(v) for k, v in raw.items()}
-        fields.pop("_op", None)
+        for hidden in ("_op", "_claims"):
+            fields.pop(hidden, None)
         return JobRecord.model_validate({name: json.loads(value) for name, value in fields.items()})
 
     def list(self, limit: int = 100, offset: int = 0) -> list[JobRecord]:
@@ -518,18 +561,19 @@ class JobRegistry:
         raw = self._call(lambda: self._client.hgetall(f"{self._job_key(job_id)}:metrics"))
         return [json.loads(_text(raw[k])) for k in sorted(raw, key=lambda k: int(_text(k)))]
 
-    def delete(self, job_id: str, from_states: Iterable[str], *, out_dir: str | None = None,
-               keys: Iterable[str] = (), op: str | None = None) -> bool:
+    def delete(self, job_id: str, from_states: Iterable[str], *, keys: Iterable[str] = (),
+               op: str | None = None) -> bool:
         """Remove the job iff it is in `from_states`, in one step (`_DELETE_LUA`): its record, its metrics
-        series, its place in the listing, its claim on `out_dir` (freed only if the job holds it) and
-        `keys` (what else the job kept in this Redis); False, with nothing removed, in any other state;
-        JobNotFound if there is no such job. A toy build claim stays: the build stays on disk, and other
-        jobs may share it. `op` as for `transition`: a retry after a lost reply is True, not missing."""
+        series, its place in the listing, its claims and `keys` (what else the job kept in this Redis);
+        False, with nothing removed, in any other state; JobNotFound if there is no such job. Its out_dir
+        claim goes; its toy build claim passes to the earliest other job that builds there (the build
+        stays on disk for them), and goes where none does. `op` as for `transition`: a retry after a
+        lost reply is True, not missing."""
         job_key = self._job_key(job_id)
         all_keys = [job_key, f"{job_key}:metrics", f"{self._prefix}:jobs", f"{self._prefix}:out_dirs",
-                    f"{self._prefix}:out_dirs:index", f"{job_key}:deleted", *keys]
-        args = [op or uuid.uuid4().hex, DELETE_MARK_TTL_S, job_id, out_dir or "",
-                *(json.dumps(s) for s in from_states)]
+                    f"{self._prefix}:out_dirs:index", f"{job_key}:deleted", f"{self._prefix}:builds",
+                    f"{self._prefix}:builds:index", *keys]
+        args = [op or uuid.uuid4().hex, DELETE_MARK_TTL_S, job_id, *(json.dumps(s) for s in from_states)]
         result = self._call(lambda: self._delete_script(keys=all_keys, args=args))
         if result == -1:
             raise JobNotFound(job_id)

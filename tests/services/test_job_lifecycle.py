@@ -114,8 +114,11 @@ def test_a_finished_job_is_deleted_with_its_buffer_and_every_attempts_submission
         with pytest.raises(JobConflict, match="still PENDING; delete it once the driver exits"):
             service.delete(job.id)  # the registry says succeeded; the driver has not exited yet
         service.launcher.status_of[resumed.submission_id] = DriverStatus("SUCCEEDED", True)
+        builds = f"{service.registry._prefix}:builds"
+        assert store.hget(builds, str(job.config["policy"]["cache_dir"] + "/default")) == job.id.encode()
         service.delete(job.id)
         assert not store.exists(namespace_key(namespace))
+        assert job.id.encode() not in store.hvals(builds)  # its toy build claim, which no other job shares
     finally:
         store.close()
     with pytest.raises(JobNotFound):

@@ -87,8 +87,9 @@ def test_a_transition_retried_after_a_lost_reply_recognises_its_own_write(regist
 
 def test_a_finished_job_is_deleted_whole_and_its_out_dir_can_be_claimed_again(registry, redis_server):
     """`delete` (DELETE /jobs/{id}): the record, its series, its listing entry, its out_dir claim (with
-    that claim's index member) and the keys named go in one step. Another job's claim, the shared toy
-    build claim (the build stays on disk) and a key not named stay."""
+    that claim's index member) and the keys named go in one step. Another job's claim and a key not
+    named stay; the shared toy build claim passes to the other job on that build (found by review: it
+    went on naming the deleted job in every refusal), and goes with the last of them."""
     prefix, client = registry._prefix, redis.Redis.from_url(redis_server)
     try:
         done = registry.create({}, "done", 3, "dddddddddddd", out_dir="/data/runs/a", build_dir="/data/cache/tiny")
@@ -97,20 +98,27 @@ def test_a_finished_job_is_deleted_whole_and_its_out_dir_can_be_claimed_again(re
         assert registry.transition(done.id, ["queued"], "succeeded")
         client.hset(f"{prefix}:hq:job-{done.id}", "sample-1", "{}")  # what the job kept beside its record
         client.set(f"{prefix}:unrelated", "1")
-        assert registry.delete(done.id, TERMINAL_STATES, out_dir="/data/runs/a", keys=[f"{prefix}:hq:job-{done.id}"])
+        assert registry.delete(done.id, TERMINAL_STATES, keys=[f"{prefix}:hq:job-{done.id}"])
         with pytest.raises(JobNotFound):
             registry.get(done.id)
         assert registry.metrics(done.id) == [] and [r.id for r in registry.list()] == [other.id]
         assert client.zrange(f"{prefix}:jobs", 0, -1) == [b"oooooooooooo"]  # not just skipped by `list`
         assert client.hgetall(f"{prefix}:out_dirs") == {b"/data/runs/b": b"oooooooooooo"}
         assert client.zrange(f"{prefix}:out_dirs:index", 0, -1) == [b"/data/runs/b"]
-        assert client.hgetall(f"{prefix}:builds") == {b"/data/cache/tiny": b"dddddddddddd"}
+        assert client.hgetall(f"{prefix}:builds") == {b"/data/cache/tiny": b"oooooooooooo"}
+        assert client.zrange(f"{prefix}:builds:index", 0, -1) == [b"/data/cache/tiny"]
         assert not client.exists(f"{prefix}:hq:job-{done.id}", f"{prefix}:job:{done.id}:metrics")
         assert client.exists(f"{prefix}:unrelated")
         registry.create({}, "again", 3, "aaaaaaaaaaaa", out_dir="/data/runs/a")  # freed
         assert _refused(registry, "cccccccccccc", out_dir="/data/runs/a/inner").owner == "aaaaaaaaaaaa"
+        taken = _refused(registry, "cccccccccccc", out_dir="/data/cache/tiny/run")
+        assert (taken.kind, taken.owner) == ("in_build", "oooooooooooo")
         with pytest.raises(JobNotFound):
             registry.delete(done.id, TERMINAL_STATES)
+        assert registry.transition(other.id, ["queued"], "failed") and registry.delete(other.id, TERMINAL_STATES)
+        assert client.hgetall(f"{prefix}:builds") == {} and client.zrange(f"{prefix}:builds:index", 0, -1) == []
+        assert client.hgetall(f"{prefix}:out_dirs") == {b"/data/runs/a": b"aaaaaaaaaaaa"}
+        registry.create({}, "inside", 3, "iiiiiiiiiiii", out_dir="/data/cache/tiny/run")  # no job builds there
     finally:
         client.close()
 
@@ -120,11 +128,12 @@ def test_a_delete_removes_a_job_only_in_the_states_it_names_and_frees_only_its_o
     try:
         running = registry.create({}, "running", 3, "rrrrrrrrrrrr", out_dir="/data/runs/r")
         assert registry.transition(running.id, ["queued"], "running")
-        assert not registry.delete(running.id, TERMINAL_STATES, out_dir="/data/runs/r")
+        assert not registry.delete(running.id, TERMINAL_STATES)
         assert registry.get(running.id).state == "running" and registry.metrics(running.id) == []
         ended = _job(registry, "ended")
         assert registry.transition(ended.id, ["queued"], "failed")
-        assert registry.delete(ended.id, TERMINAL_STATES, out_dir="/data/runs/r")  # names a claim it does not hold
+        client.hset(f"{registry._prefix}:job:{ended.id}", "_claims", json.dumps(["/data/runs/r", ""]))  # not its own
+        assert registry.delete(ended.id, TERMINAL_STATES)
         assert client.hgetall(f"{registry._prefix}:out_dirs") == {b"/data/runs/r": b"rrrrrrrrrrrr"}
         assert [r.id for r in registry.list()] == [running.id]
     finally:
@@ -353,13 +362,40 @@ def test_jobs_registered_before_build_claims_get_theirs_from_their_configs(regis
     registry.create(old, "old", 1, "oooooooooooo", out_dir="/data/jobs/o")
     registry.create(own, "own", 1, "pppppppppppp", out_dir="/data/jobs/p")  # on its own model: builds nothing
     prefix = registry._prefix
-    client.delete(f"{prefix}:builds", f"{prefix}:builds:index", f"{prefix}:builds:filled")  # as before the change
+    client.delete(f"{prefix}:builds", f"{prefix}:builds:index", f"{prefix}:builds:filled")  # as before the change,
+    for job_id in ("oooooooooooo", "pppppppppppp"):  # which also came before jobs recorded their claims
+        client.hdel(f"{prefix}:job:{job_id}", "_claims")
     taken = _refused(registry, "nnnnnnnnnnnn", out_dir="/data/old/tiny/run")
     assert (taken.kind, taken.owner, taken.claimed) == ("in_build", "oooooooooooo", "/data/old/tiny")
     registry.create({}, "new", 1, "qqqqqqqqqqqq", out_dir="/data/own/tiny")
     assert client.hgetall(f"{prefix}:builds") == {b"/data/old/tiny": b"oooooooooooo"}
     client.delete(f"{prefix}:builds:index")  # lost: rebuilt by the next create, one without a build too
     assert _refused(registry, "rrrrrrrrrrrr", out_dir="/data/old").kind == "holds_build"
+
+
+def test_a_job_registered_before_its_claims_were_recorded_has_them_freed_from_its_config(registry, redis_server):
+    """A job's hash records the directories it claimed (`_claims`), which `delete` frees; a job from
+    before that reads them from its stored config, as the build claims' fill does, both as the job
+    deleted and as the heir of its build claim."""
+    client, prefix = redis.Redis.from_url(redis_server), registry._prefix
+    try:
+        def old(job_id: str, out_dir: str) -> None:
+            config = {"out_dir": out_dir, "policy": {"preset": "tiny", "cache_dir": "/data/old", "model_path": None}}
+            registry.create(config, job_id, 1, job_id, out_dir=out_dir, build_dir="/data/old/tiny")
+            assert json.loads(client.hget(f"{prefix}:job:{job_id}", "_claims")) == [out_dir, "/data/old/tiny"]
+            client.hdel(f"{prefix}:job:{job_id}", "_claims")  # as registered before the change
+            assert registry.transition(job_id, ["queued"], "succeeded")
+
+        old("aaaaaaaaaaaa", "/data/jobs/a")
+        old("bbbbbbbbbbbb", "/data/jobs/b")
+        assert "_claims" not in registry.get("aaaaaaaaaaaa").model_dump()
+        assert registry.delete("aaaaaaaaaaaa", TERMINAL_STATES)
+        assert client.hgetall(f"{prefix}:out_dirs") == {b"/data/jobs/b": b"bbbbbbbbbbbb"}
+        assert client.hgetall(f"{prefix}:builds") == {b"/data/old/tiny": b"bbbbbbbbbbbb"}
+        assert registry.delete("bbbbbbbbbbbb", TERMINAL_STATES)
+        assert client.hgetall(f"{prefix}:out_dirs") == {} and client.hgetall(f"{prefix}:builds") == {}
+    finally:
+        client.close()
 
 
 def test_a_claim_freed_with_hdel_no_longer_blocks_and_a_lost_index_is_rebuilt(registry, redis_server):
