@@ -228,6 +228,20 @@ def test_free_ports_lie_between_rays_worker_ports_and_the_ephemeral_range_and_ar
             sock.bind(("127.0.0.1", port))  # free when handed out
 
 
+def test_a_port_in_use_is_passed_over_for_the_next_choice(monkeypatch):
+    """free_port binds each port it picks before it hands it out (with 200 random picks the test
+    above meets its one held port too seldom to tell)."""
+    import services.local as local
+
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", free_port()))
+        held.listen()
+        taken, free = held.getsockname()[1], free_port()
+        picks = iter([taken, free])
+        monkeypatch.setattr(local._port_choice, "randrange", lambda low, high: next(picks))
+        assert free_port() == free
+
+
 def test_a_reply_that_is_not_http_is_not_ready_rather_than_an_error():
     from services.local import http_ok
 
