@@ -16,8 +16,8 @@
   record, metrics series and listing entry, its claim on its out_dir (which a new job may then name,
   once it holds no run), its share of its toy build's claim and its high-quality buffer in Redis,
   in one registry step that checks the state again (a resume that came first wins: a conflict);
-  then the launcher forgets every attempt's submission (Ray deletes its job records). Files on disk
-  stay: the out_dir, the toy build and the drivers' logs.
+  then the buffer's offer tokens go, and the launcher forgets every attempt's submission (Ray
+  deletes its job records). Files on disk stay: the out_dir, the toy build and the drivers' logs.
 - logs: the tail of an attempt's driver log, from the launcher (Ray's job log, or the subprocess
   launcher's file); NoLogs (404) where there is none, ClusterUnavailable (503) where Ray cannot tell.
 - refresh: a job the registry calls active whose driver the launcher reports finished (killed,
@@ -496,7 +496,8 @@ class JobService:
         in_redis = buffer.get("backend") == "redis" and buffer.get("namespace")
         keys = [namespace_key(buffer["namespace"])] if in_redis else []
         # The state is checked again in the same step as the removal: a resume since the read wins.
-        if not self.registry.delete(job_id, TERMINAL_STATES, keys=keys):
+        # The buffer's offer tokens (`<hash>:offer:<token>`) go after it.
+        if not self.registry.delete(job_id, TERMINAL_STATES, keys=keys, key_prefixes=[f"{k}:offer:" for k in keys]):
             raise JobConflict(f"job {job_id} changed state; try again")
         self.launcher.forget([submission_id(record, attempt) for attempt in range(1, record.attempts + 1)])
 

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 import uuid
 from typing import Any, Callable, Iterable, Literal, TypeVar
@@ -562,13 +563,15 @@ class JobRegistry:
         return [json.loads(_text(raw[k])) for k in sorted(raw, key=lambda k: int(_text(k)))]
 
     def delete(self, job_id: str, from_states: Iterable[str], *, keys: Iterable[str] = (),
-               op: str | None = None) -> bool:
+               key_prefixes: Iterable[str] = (), op: str | None = None) -> bool:
         """Remove the job iff it is in `from_states`, in one step (`_DELETE_LUA`): its record, its metrics
         series, its place in the listing, its claims and `keys` (what else the job kept in this Redis);
         False, with nothing removed, in any other state; JobNotFound if there is no such job. Its out_dir
         claim goes; its toy build claim passes to the earliest other job that builds there (the build
-        stays on disk for them), and goes where none does. `op` as for `transition`: a retry after a
-        lost reply is True, not missing."""
+        stays on disk for them), and goes where none does. Then every key starting with one of
+        `key_prefixes` goes too (keys a job made one by one, such as its buffer's offer tokens), by SCAN,
+        so not in that step: a job that no longer exists makes none. `op` as for `transition`: a retry
+        after a lost reply is True, not missing."""
         job_key = self._job_key(job_id)
         all_keys = [job_key, f"{job_key}:metrics", f"{self._prefix}:jobs", f"{self._prefix}:out_dirs",
                     f"{self._prefix}:out_dirs:index", f"{job_key}:deleted", f"{self._prefix}:builds",
@@ -577,7 +580,22 @@ class JobRegistry:
         result = self._call(lambda: self._delete_script(keys=all_keys, args=args))
         if result == -1:
             raise JobNotFound(job_id)
+        if result == 1:
+            for prefix in key_prefixes:
+                self._call(lambda: self._delete_prefixed(prefix))
         return result == 1
+
+    def _delete_prefixed(self, prefix: str, batch: int = 500) -> None:
+        """DEL every key starting with `prefix`, `batch` at a time (idempotent, so a retry may repeat it)."""
+        pattern = re.sub(r"([*?\[\]\\])", r"\\\1", prefix) + "*"
+        found = []
+        for key in self._client.scan_iter(match=pattern, count=batch):
+            found.append(key)
+            if len(found) == batch:
+                self._client.delete(*found)
+                found = []
+        if found:
+            self._client.delete(*found)
 
     def request_cancel(self, job_id: str) -> None:
         self.update(job_id, cancel_requested=True)

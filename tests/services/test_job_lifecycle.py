@@ -9,7 +9,8 @@ import uuid
 import pytest
 import redis
 
-from buffer.redis_buffer import namespace_key
+from buffer.base import BufferEntry
+from buffer.redis_buffer import RedisBuffer, namespace_key
 from qsgrpo.config import JobConfig
 from services.launcher import RESUMABLE_STATES, DriverStatus, JobConflict, JobService, LaunchError, NoLogs
 from services.registry import JobNotFound, JobRegistry
@@ -110,14 +111,20 @@ def test_a_finished_job_is_deleted_with_its_buffer_and_every_attempts_submission
     assert service.registry.transition(job.id, ["queued"], "succeeded")  # what the driver does
     store = redis.Redis.from_url(redis_server)
     try:
-        store.hset(namespace_key(namespace), "sample-1", "{}")  # the job's high-quality buffer
+        buffer = RedisBuffer.from_url(redis_server, namespace, 0.5)  # the job's high-quality buffer
+        assert buffer.offer(BufferEntry("sample-1", "text", [1, 2], 1.0, 1, 0.0))
+        buffer.close()
+        offers = f"{namespace_key(namespace)}:offer:*"
+        assert len(store.keys(offers)) == 1  # its token, by which a retried offer knows it landed
+        store.set(f"{namespace_key(namespace)}x:offer:t", "1")  # another namespace's, which stays
         with pytest.raises(JobConflict, match="still PENDING; delete it once the driver exits"):
             service.delete(job.id)  # the registry says succeeded; the driver has not exited yet
         service.launcher.status_of[resumed.submission_id] = DriverStatus("SUCCEEDED", True)
         builds = f"{service.registry._prefix}:builds"
         assert store.hget(builds, str(job.config["policy"]["cache_dir"] + "/default")) == job.id.encode()
         service.delete(job.id)
-        assert not store.exists(namespace_key(namespace))
+        assert not store.exists(namespace_key(namespace)) and store.keys(offers) == []
+        assert store.exists(f"{namespace_key(namespace)}x:offer:t")
         assert job.id.encode() not in store.hvals(builds)  # its toy build claim, which no other job shares
     finally:
         store.close()

@@ -140,6 +140,26 @@ def test_a_delete_removes_a_job_only_in_the_states_it_names_and_frees_only_its_o
         client.close()
 
 
+def test_a_delete_removes_the_keys_under_the_prefixes_it_names_and_no_other(registry, redis_server):
+    """`key_prefixes` (a buffer's offer tokens, one key per stored offer): every key that starts with
+    one goes, however many, a prefix's glob characters taken as themselves; a refused delete removes
+    none."""
+    client = redis.Redis.from_url(redis_server)
+    try:
+        job = _job(registry)
+        tokens = [f"hq:a*[1]:offer:{i}" for i in range(1234)]  # more than one SCAN batch
+        others = ["hq:a*[1]x:offer:0", "hq:ab1:offer:0", "hq:a*[1]:offe"]  # what a glob `*` or `[1]` would take
+        client.mset({key: "1" for key in tokens + others})
+        assert registry.transition(job.id, ["queued"], "running")
+        assert not registry.delete(job.id, TERMINAL_STATES, key_prefixes=["hq:a*[1]:offer:"])
+        assert client.exists(*tokens) == len(tokens)
+        assert registry.transition(job.id, ["running"], "succeeded")
+        assert registry.delete(job.id, TERMINAL_STATES, key_prefixes=["hq:a*[1]:offer:"])
+        assert client.exists(*tokens) == 0 and client.exists(*others) == len(others)
+    finally:
+        client.close()
+
+
 def test_a_delete_retried_after_a_lost_reply_recognises_its_own_removal(registry):
     job = _job(registry)
     assert registry.transition(job.id, ["queued"], "cancelled")
