@@ -56,7 +56,15 @@ one untimed push, against 0.039 s). So the untimed pushes are at least as many a
 once (`--store-mb` / state-dict size) and go on, up to three times as many, until a put faults on
 under 1% of its pages; the JSON keeps how many ran (`warmups_done`) and each timed put's faults as
 a fraction of its pages (`put_page_faults`). A job pays those faults once per store page, in its
-first pushes. Copies are timed in the same run.
+first pushes. A push is slow too when the pushing process runs a full garbage collection meanwhile,
+which pauses it whole: in a probe of 150 pushes per format (the 503 MB state dict to one receiver,
+2-core AMD EPYC, 2026-12-25) one "wire/tensor" push took 0.219 s against a median of 0.045 s,
+0.169 s of it a full collection of this process's ~239,000 tracked objects, while the "wire"
+pushes, whose put serialises one buffer rather than 60, met none. The JSON keeps the seconds of
+each full collection during each timed push (`full_gc_s`). (In a Ray job the pushing process is
+the learner actor, which ran no full collection in the ten iterations of a tiny toy job once it
+had started, measured the same day; a rollout actor's vLLM engine freezes the heap it started with,
+`gc.freeze`, so its full collections took 12-23 ms.) Copies are timed in the same run.
 The Ray object store is capped at `--store-mb` (this machine is small).
 
 Prints a table and writes JSON (default bench/results/weight_push.json, shape in bench/common.py).
@@ -65,6 +73,7 @@ Usage: python bench/bench_weight_push.py [--actors 1,2,4] [--synthetic-mb 500] [
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import resource
 import statistics
@@ -236,11 +245,37 @@ def page_faults() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
+class FullCollections:
+    """Seconds of each full (oldest-generation) garbage collection this process runs while active:
+    one pauses whatever the process is doing, a push included (module docstring)."""
+
+    def __init__(self):
+        self.seconds: list[float] = []
+        self._started: float | None = None
+
+    def _observe(self, phase: str, info: dict) -> None:
+        if info["generation"] != 2:
+            return
+        if phase == "start":
+            self._started = time.perf_counter()
+        elif self._started is not None:
+            self.seconds.append(time.perf_counter() - self._started)
+            self._started = None
+
+    def __enter__(self) -> "FullCollections":
+        gc.callbacks.append(self._observe)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        gc.callbacks.remove(self._observe)
+
+
 def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materialize: bool = False,
                  warmups: int = 1) -> dict:
     """Median seconds of put + receive on every receiver after untimed pushes: at least `warmups`,
     and more (up to three times as many) until a put faults on under `WARM_FAULTS` of its pages;
-    checks every receiver got every byte. Keeps each timed put's faults, as a fraction of pages."""
+    checks every receiver got every byte. Keeps each timed put's faults, as a fraction of pages, and
+    the seconds of each full garbage collection during each timed push."""
     import ray
 
     pages = max(1, nbytes // PAGE_BYTES)
@@ -252,21 +287,23 @@ def push_seconds(receivers, payload: dict, nbytes: int, repeats: int, materializ
         ray.get([r.receive.remote(warm, -1, materialize) for r in receivers])
         del warm
         done += 1
-    totals, puts, faults = [], [], []
+    totals, puts, faults, collections = [], [], [], []
     for version in range(repeats):
         before = page_faults()
-        started = time.perf_counter()
-        ref = ray.put(payload)
-        put_done = time.perf_counter()
-        faults.append((page_faults() - before) / pages)
-        acks = ray.get([r.receive.remote(ref, version, materialize) for r in receivers])
-        totals.append(time.perf_counter() - started)
+        with FullCollections() as full:
+            started = time.perf_counter()
+            ref = ray.put(payload)
+            put_done = time.perf_counter()
+            faults.append((page_faults() - before) / pages)
+            acks = ray.get([r.receive.remote(ref, version, materialize) for r in receivers])
+            totals.append(time.perf_counter() - started)
         puts.append(put_done - started)
+        collections.append(full.seconds)
         if any(a != (version, nbytes) for a in acks):
             raise RuntimeError(f"a receiver got {acks}, expected ({version}, {nbytes}) each")
         del ref
     return {"push_s": statistics.median(totals), "put_s": statistics.median(puts), "push_runs_s": totals,
-            "warmups_done": done, "put_page_faults": faults}
+            "warmups_done": done, "put_page_faults": faults, "full_gc_s": collections}
 
 
 def measure(name: str, state_dict: dict, actor_counts, repeats: int, store_bytes: int = 0) -> list[dict]:

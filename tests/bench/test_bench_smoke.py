@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 
 import pytest
 import torch
@@ -257,6 +258,23 @@ def test_the_copy_baseline_is_the_faster_of_one_thread_and_rays_count(monkeypatc
         assert chosen == used and runs == {1: [one] * 5, 2: [two] * 5}
     chosen, runs = bench_weight_push.baseline_copy({}, 7, 1)  # one CPU: one way only
     assert chosen == 1 and list(runs) == [1]
+
+
+def test_a_push_keeps_the_seconds_of_each_full_collection_it_met_and_of_no_younger_one():
+    """bench_weight_push's `full_gc_s`: a full collection pauses the pushing process whole (the
+    module docstring's probe: one 0.219 s push, 0.169 s of it a full collection)."""
+    import gc
+
+    with bench_weight_push.FullCollections() as full:
+        gc.collect(0)
+        gc.collect(1)
+        assert full.seconds == []
+        started = time.perf_counter()
+        gc.collect()
+        took = time.perf_counter() - started
+    assert len(full.seconds) == 1 and 0 <= full.seconds[0] <= took
+    gc.collect()  # after the block: no longer watched
+    assert len(full.seconds) == 1 and full._observe not in gc.callbacks
 
 
 def test_warmup_pushes_fill_the_object_store_once():
