@@ -582,7 +582,7 @@ class JobRegistry:
             raise JobNotFound(job_id)
         if result == 1:
             for prefix in key_prefixes:
-                self._call(lambda: self._delete_prefixed(prefix))
+                self._call(lambda prefix=prefix: self._delete_prefixed(prefix))
         return result == 1
 
     def _delete_prefixed(self, prefix: str, batch: int = 500) -> None:
