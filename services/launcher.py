@@ -18,6 +18,8 @@
   in one registry step that checks the state again (a resume that came first wins: a conflict);
   then the buffer's offer tokens go, and the launcher forgets every attempt's submission (Ray
   deletes its job records). Files on disk stay: the out_dir, the toy build and the drivers' logs.
+- list: jobs newest first, each refreshed (below); filtered by state, the filter sees the refreshed
+  state and the offset counts matching jobs only (the registry is read a page at a time).
 - logs: the tail of an attempt's driver log, from the launcher (Ray's job log, or the subprocess
   launcher's file); NoLogs (404) where there is none, ClusterUnavailable (503) where Ray cannot tell.
 - refresh: a job the registry calls active whose driver the launcher reports finished (killed,
@@ -50,7 +52,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Collection, Protocol
 
 from buffer.redis_buffer import namespace_key
 from qsgrpo.config import JobConfig
@@ -60,6 +62,7 @@ from services.settings import Settings
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 RESUMABLE_STATES = frozenset({"failed", "cancelled"})
 LOG_TAIL_BYTES = 65_536  # of a driver log, unless a request asks for another tail
+LIST_PAGE = 200  # records read at a time by a listing filtered by state
 log = logging.getLogger(__name__)
 
 
@@ -418,8 +421,24 @@ class JobService:
     def get(self, job_id: str) -> JobRecord:
         return self.refresh(self.registry.get(job_id))
 
-    def list(self, limit: int = 100, offset: int = 0) -> list[JobRecord]:
-        return [self.refresh(r) for r in self.registry.list(limit, offset)]
+    def list(self, limit: int = 100, offset: int = 0, states: Collection[str] | None = None) -> list[JobRecord]:
+        """Jobs newest first, each reconciled with its driver (`refresh`). With `states`, only those in
+        one of them once reconciled, `offset` counting only those: the registry is read a page at a
+        time until `limit` are found or the listing ends."""
+        if states is None:
+            return [self.refresh(r) for r in self.registry.list(limit, offset)]
+        found, skip, start, page = [], offset, 0, max(limit, LIST_PAGE)
+        while len(found) < limit and start < self.registry.count():
+            for record in self.registry.list(page, start):
+                record = self.refresh(record)
+                if record.state not in states:
+                    continue
+                if skip:
+                    skip -= 1
+                elif len(found) < limit:
+                    found.append(record)
+            start += page
+        return found
 
     def metrics(self, job_id: str) -> list[dict]:
         """The per-iteration series of an existing job (JobNotFound otherwise, not an empty list)."""

@@ -484,6 +484,10 @@ class JobRegistry:
                 log.warning("job record %s is unreadable, left out of the list: %s", _text(job_id), exc)
         return records
 
+    def count(self) -> int:
+        """Jobs in the listing (`list`'s ids, read or not)."""
+        return int(self._call(lambda: self._client.zcard(f"{self._prefix}:jobs")))
+
     def transition(self, job_id: str, from_states: Iterable[str], to_state: JobState, *,
                    where: dict[str, Any] | None = None, op: str | None = None, **fields: Any) -> bool:
         """Set `state = to_state` (and `fields`) iff the job is in `from_states` and each field named

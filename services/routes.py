@@ -23,7 +23,7 @@ from qsgrpo.config import JobConfig
 from services.dashboard import render_dashboard
 from services.launcher import LOG_TAIL_BYTES, JobService
 from services.paths import confine_job_config, out_dir_taken
-from services.registry import OutDirTaken, new_job_id
+from services.registry import JobState, OutDirTaken, new_job_id
 from services.schemas import Health, JobCreated, JobDetail, JobList, JobSummary, Liveness, MetricsSeries
 from services.settings import Settings
 
@@ -103,8 +103,12 @@ def create_job(config: JobConfig, settings: SettingsDep, jobs: JobsDep) -> JobCr
 
 @jobs_router.get("", response_model=JobList)
 def list_jobs(jobs: JobsDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-              offset: Annotated[int, Query(ge=0, le=10**9)] = 0) -> JobList:  # Redis indexes are int64
-    return JobList(jobs=[JobSummary.of(r) for r in jobs.list(limit, offset)])
+              offset: Annotated[int, Query(ge=0, le=10**9)] = 0,  # Redis indexes are int64
+              state: Annotated[list[JobState] | None, Query(
+                  description="Only jobs in these states (repeat it for several); `offset` counts those only.")] = None
+              ) -> JobList:
+    """Jobs newest first."""
+    return JobList(jobs=[JobSummary.of(r) for r in jobs.list(limit, offset, None if state is None else set(state))])
 
 
 @jobs_router.get("/{job_id}", response_model=JobDetail, responses={404: {"description": "No such job"}})

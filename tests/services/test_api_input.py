@@ -101,6 +101,7 @@ def test_list_offsets_beyond_any_registry_are_422_and_the_largest_allowed_is_an_
     with live.client() as client:
         assert _locs(client.get("/jobs", params={"offset": 10**20})) == [("query", "offset")]  # a 500 before
         assert client.get("/jobs", params={"offset": 10**9}).json() == {"jobs": []}
+        assert _locs(client.get("/jobs", params={"state": ["running", "stuck"]})) == [("query", "state", 1)]
 
 
 def test_paths_outside_the_data_root_are_422(live, tmp_path):
@@ -351,11 +352,16 @@ def test_subprocess_launcher_runs_and_cancels_jobs_without_ray(api_factory):
         cancelled = local.wait_for_state(client, long_id, {"cancelled", "failed", "succeeded"}, timeout_s=30)
         series = client.get(f"/jobs/{done_id}/metrics").json()["series"]
         conflict = client.post(f"/jobs/{done_id}/cancel")  # a finished job: a state conflict, 409
+        by_state = {query: [j["id"] for j in client.get(f"/jobs?{query}").json()["jobs"]]
+                    for query in ("state=succeeded", "state=cancelled&state=succeeded", "state=running",
+                                  "state=succeeded&state=cancelled&offset=1")}
         logs = {"all": client.get(f"/jobs/{done_id}/logs"), "tail": client.get(f"/jobs/{done_id}/logs?tail=7"),
                 "attempt 2": client.get(f"/jobs/{done_id}/logs?attempt=2"),
                 "too long": client.get(f"/jobs/{done_id}/logs?tail={(1 << 20) + 1}")}
     assert done["state"] == "succeeded", done["error"]
     assert [e["step"] for e in series] == [1, 2, 3] and done["submission_id"] == f"qsgrpo-no-ray-{done_id}-1"
+    assert by_state == {"state=succeeded": [done_id], "state=cancelled&state=succeeded": [long_id, done_id],
+                        "state=running": [], "state=succeeded&state=cancelled&offset=1": [done_id]}
     assert cancelled["state"] == "cancelled" and cancelled["step"] < 500
     assert conflict.status_code == 409, conflict.text
     log_file = local.data_root / "logs" / f"{done['submission_id']}.log"

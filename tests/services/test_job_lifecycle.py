@@ -13,6 +13,7 @@ from buffer.base import BufferEntry
 from buffer.redis_buffer import RedisBuffer, namespace_key
 from qsgrpo.config import JobConfig
 from services.launcher import RESUMABLE_STATES, DriverStatus, JobConflict, JobService, LaunchError, NoLogs
+from services import launcher as launcher_module
 from services.registry import JobNotFound, JobRegistry
 
 
@@ -144,6 +145,28 @@ def test_an_active_job_is_not_deleted_but_one_whose_driver_died_is(service):
     service.launcher.status_of[running.submission_id] = DriverStatus("FAILED", True, "exit code -9")
     service.delete(running.id)  # read as failed first (refresh), then removed
     assert [r.id for r in service.list()] == [queued.id] and service.launcher.forgotten == [running.submission_id]
+
+
+def test_a_listing_by_state_reads_jobs_as_reconciled_and_pages_among_the_matches(service, monkeypatch):
+    """GET /jobs?state=...: the filter applies after `refresh` (a running job whose driver died lists as
+    failed), and `offset` and `limit` count matching jobs only, over several pages of the registry."""
+    monkeypatch.setattr(launcher_module, "LIST_PAGE", 2)
+    jobs = {f"j{i}": _submit(service, f"j{i}") for i in range(7)}  # j0 oldest
+    ends = {"j0": "running", "j1": "succeeded", "j2": "failed", "j4": "succeeded", "j5": "running", "j6": "cancelled"}
+    for name, state in ends.items():
+        assert service.registry.transition(jobs[name].id, ["queued"], state)
+    service.launcher.status_of[jobs["j0"].submission_id] = DriverStatus("FAILED", True, "exit code -9")
+
+    def names(**query) -> list[str]:
+        return [r.name for r in service.list(**query)]
+
+    ended = {"succeeded", "failed", "cancelled"}
+    assert names(states={"failed"}) == ["j2", "j0"] and names(states={"running"}) == ["j5"]
+    assert names(states=ended) == ["j6", "j4", "j2", "j1", "j0"]
+    assert names(states=ended, limit=2, offset=1) == ["j4", "j2"]
+    assert names(states=ended, limit=3, offset=4) == ["j0"] and names(states=ended, offset=5) == []
+    assert names(states={"queued"}) == ["j3"] and names(states=set()) == []
+    assert names(limit=3, offset=1) == ["j5", "j4", "j3"]  # unfiltered: offsets count every job
 
 
 def test_a_resume_that_lands_before_a_delete_wins_and_the_job_stays(service):
