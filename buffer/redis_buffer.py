@@ -39,6 +39,11 @@ def namespace_key(namespace: str) -> str:
     return f"{KEY_PREFIX}:{namespace}"
 
 
+def offer_token_prefix(namespace: str) -> str:
+    """What every offer token key of namespace `namespace` starts with (the module docstring)."""
+    return f"{namespace_key(namespace)}:offer:"
+
+
 RETRIABLE = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, TimeoutError)
 
 
@@ -158,7 +163,7 @@ class RedisBuffer(HighQualityBuffer):
         if not self.accepts(entry.reward):
             return False
         entry.validate()
-        keys = [self._key, f"{self._key}:offer:{uuid.uuid4().hex}"]
+        keys = [self._key, f"{offer_token_prefix(self.namespace)}{uuid.uuid4().hex}"]
         args = [entry.sample_id, repr(float(entry.reward)), repr(self.threshold), entry.to_json(),
                 OFFER_TOKEN_TTL_S]
         return self._call(lambda _: bool(self._offer_script(keys=keys, args=args)))

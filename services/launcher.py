@@ -54,7 +54,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Collection, Protocol
 
-from buffer.redis_buffer import namespace_key
+from buffer.redis_buffer import namespace_key, offer_token_prefix
 from qsgrpo.config import JobConfig
 from services.registry import ACTIVE_STATES, MAX_ERROR_CHARS, TERMINAL_STATES, JobRecord, JobRegistry
 from services.settings import Settings
@@ -512,11 +512,11 @@ class JobService:
                 raise JobConflict(f"job {job_id} is {record.state}, but its driver ({record.submission_id}) is still "
                                   f"{status.state}; delete it once the driver exits (seconds)")
         buffer = record.config.get("buffer") or {}
-        in_redis = buffer.get("backend") == "redis" and buffer.get("namespace")
-        keys = [namespace_key(buffer["namespace"])] if in_redis else []
+        namespaces = [buffer["namespace"]] if buffer.get("backend") == "redis" and buffer.get("namespace") else []
         # The state is checked again in the same step as the removal: a resume since the read wins.
-        # The buffer's offer tokens (`<hash>:offer:<token>`) go after it.
-        if not self.registry.delete(job_id, TERMINAL_STATES, keys=keys, key_prefixes=[f"{k}:offer:" for k in keys]):
+        # The buffer's offer tokens go after it.
+        if not self.registry.delete(job_id, TERMINAL_STATES, keys=[namespace_key(n) for n in namespaces],
+                                    key_prefixes=[offer_token_prefix(n) for n in namespaces]):
             raise JobConflict(f"job {job_id} changed state; try again")
         self.launcher.forget([submission_id(record, attempt) for attempt in range(1, record.attempts + 1)])
 
