@@ -428,15 +428,17 @@ class JobService:
         if states is None:
             return [self.refresh(r) for r in self.registry.list(limit, offset)]
         found, skip, start, page = [], offset, 0, max(limit, LIST_PAGE)
-        while len(found) < limit and start < self.registry.count():
+        while start < self.registry.count():
             for record in self.registry.list(page, start):
-                record = self.refresh(record)
+                record = self.refresh(record)  # may ask the launcher: none once the page is full
                 if record.state not in states:
                     continue
                 if skip:
                     skip -= 1
-                elif len(found) < limit:
-                    found.append(record)
+                    continue
+                found.append(record)
+                if len(found) == limit:
+                    return found
             start += page
         return found
 

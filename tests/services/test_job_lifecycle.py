@@ -167,6 +167,9 @@ def test_a_listing_by_state_reads_jobs_as_reconciled_and_pages_among_the_matches
     assert names(states=ended, limit=3, offset=4) == ["j0"] and names(states=ended, offset=5) == []
     assert names(states={"queued"}) == ["j3"] and names(states=set()) == []
     assert names(limit=3, offset=1) == ["j5", "j4", "j3"]  # unfiltered: offsets count every job
+    refreshed = []
+    monkeypatch.setattr(service, "refresh", lambda record: refreshed.append(record.name) or record)
+    assert names(states={"cancelled"}, limit=1) == ["j6"] and refreshed == ["j6"]  # not the page's rest
 
 
 def test_a_resume_that_lands_before_a_delete_wins_and_the_job_stays(service):
