@@ -4,7 +4,8 @@ Everything here takes tensors and explicit scalars and returns tensors: no confi
 `.item()`, no logging, no model. It imports only torch. Shapes use G = responses in a group and
 T = padded response length; `mask` marks each response's valid (non-pad, response-only) tokens.
 
-Contract (SPEC 6, matching TRL's `loss_type="grpo"` aggregation):
+Contract (SPEC 6; the aggregation equals TRL's `loss_type="grpo"` only when every group has the
+same size, since TRL averages over all responses of the batch while groups here weigh equally):
 - advantage `A_i = (r_i - mean r) / (std r + eps)`, std with Bessel's correction;
 - per token `rho = exp(logp - old_logp)`, `surrogate = min(rho*A, clip(rho, 1-eps, 1+eps)*A)`;
 - k3 KL to the reference `kl = exp(d) - d - 1` with `d = ref_logp - logp` (non-negative; computed as
