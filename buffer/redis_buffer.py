@@ -14,12 +14,18 @@ are retried with bounded exponential backoff; redis-py reconnects on the next at
 restarted server is picked up transparently. redis-py's own retry is switched off so that this
 one bounded policy is the only one. An `offer` whose reply was lost to a connection error may have
 been applied: each call carries a fresh token, and the script that stores an entry also marks its
-token (`<key>:offer:<token>`, expiring after `OFFER_TOKEN_TTL_S`), so a retry of an applied call
-answers True even if a higher reward has replaced the entry since.
+token (`qsgrpo:hq-offer:<digest of the namespace>:<token>`, expiring after `OFFER_TOKEN_TTL_S`), so
+a retry of an applied call answers True even if a higher reward has replaced the entry since. The
+tokens have their own key family and a fixed-length digest of the namespace, so that one
+namespace's tokens are exactly the keys that start with its `offer_token_prefix`. (They were
+`<key>:offer:<token>`, which namespaces with a colon broke: the hash of the namespace
+`team:offer:x` started with the token prefix of `team`, and deleting that job's tokens deleted the
+other job's buffer; found by review.)
 Durability across Redis restarts comes from the server's AOF (deployment: `appendonly yes`).
 """
 from __future__ import annotations
 
+import hashlib
 import time
 import uuid
 from typing import Callable, Iterable, TypeVar
@@ -35,13 +41,15 @@ T = TypeVar("T")
 
 
 def namespace_key(namespace: str) -> str:
-    """The Redis hash of buffer namespace `namespace` (its offers' token keys start with it too)."""
+    """The Redis hash of buffer namespace `namespace`."""
     return f"{KEY_PREFIX}:{namespace}"
 
 
 def offer_token_prefix(namespace: str) -> str:
-    """What every offer token key of namespace `namespace` starts with (the module docstring)."""
-    return f"{namespace_key(namespace)}:offer:"
+    """What every offer token key of namespace `namespace` starts with, and no other key of this
+    module (the module docstring)."""
+    digest = hashlib.sha256(namespace.encode()).hexdigest()[:32]
+    return f"{KEY_PREFIX}-offer:{digest}:"
 
 
 RETRIABLE = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, TimeoutError)

@@ -366,7 +366,7 @@ def test_redis_offer_whose_reply_was_lost_reports_what_it_did(redis_server):
     earlier attempt stored it, even once a higher reward has replaced it, and False if none did."""
     import redis
 
-    from buffer.redis_buffer import OFFER_TOKEN_TTL_S, RedisBuffer
+    from buffer.redis_buffer import OFFER_TOKEN_TTL_S, RedisBuffer, offer_token_prefix
 
     ns = f"lost-{uuid.uuid4().hex[:8]}"
     buf = RedisBuffer.from_url(redis_server, ns, DELTA, backoff_s=0.01)
@@ -387,7 +387,7 @@ def test_redis_offer_whose_reply_was_lost_reports_what_it_did(redis_server):
         buf._offer_script = LosesReplies(script, [True])  # ran and stored nothing: still False
         assert buf.offer(entry("s", 2.2, "below the rival")) is False and buf.get("s").text == "rival"
 
-        tokens = [k for k in redis.Redis.from_url(redis_server).scan_iter(f"{buf.key}:offer:*")]
+        tokens = [k for k in redis.Redis.from_url(redis_server).scan_iter(f"{offer_token_prefix(buf.namespace)}*")]
         assert len(tokens) == 4  # one per call that stored (three here, one the rival's), each expiring
         assert all(0 < redis.Redis.from_url(redis_server).ttl(k) <= OFFER_TOKEN_TTL_S for k in tokens)
         assert {i for i, _ in buf.items()} == {"s", "t", "u"}  # the tokens are not entries
@@ -395,6 +395,33 @@ def test_redis_offer_whose_reply_was_lost_reports_what_it_did(redis_server):
         buf.clear()
         buf.close()
         rival.close()
+
+
+def test_a_namespaces_offer_token_prefix_starts_no_other_namespaces_keys(redis_server):
+    """What a job's delete removes by prefix (`offer_token_prefix`) is that namespace's tokens and
+    nothing else, whatever the namespaces (the config lets them hold ':'): with tokens named
+    `<hash>:offer:<token>`, the hash of `team:offer:x` began with the prefix of `team`."""
+    import redis
+
+    from buffer.redis_buffer import RedisBuffer, offer_token_prefix
+
+    base = f"team-{uuid.uuid4().hex[:8]}"
+    names = [base, f"{base}:offer:x", f"{base}:offer:", f"{base}x", f"{base}:offe"]
+    buffers = [RedisBuffer.from_url(redis_server, n, DELTA) for n in names]
+    client = redis.Redis.from_url(redis_server)
+    try:
+        for buf in buffers:
+            assert buf.offer(entry("s", 2.5, buf.namespace))
+        for buf in buffers:
+            prefix = offer_token_prefix(buf.namespace).encode()
+            matched = [k for k in client.scan_iter(count=1000) if k.startswith(prefix)]
+            assert len(matched) == 1 and client.type(matched[0]) == b"string"  # its one token, no hash
+            assert not any(other.key.encode().startswith(prefix) for other in buffers)
+    finally:
+        for buf in buffers:
+            buf.clear()
+            buf.close()
+        client.close()
 
 
 @pytest.mark.parametrize("field, value", [

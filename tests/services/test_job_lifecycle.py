@@ -10,7 +10,7 @@ import pytest
 import redis
 
 from buffer.base import BufferEntry
-from buffer.redis_buffer import RedisBuffer, namespace_key
+from buffer.redis_buffer import RedisBuffer, namespace_key, offer_token_prefix
 from qsgrpo.config import JobConfig
 from services.launcher import RESUMABLE_STATES, DriverStatus, JobConflict, JobService, LaunchError, NoLogs
 from services import launcher as launcher_module
@@ -115,9 +115,11 @@ def test_a_finished_job_is_deleted_with_its_buffer_and_every_attempts_submission
         buffer = RedisBuffer.from_url(redis_server, namespace, 0.5)  # the job's high-quality buffer
         assert buffer.offer(BufferEntry("sample-1", "text", [1, 2], 1.0, 1, 0.0))
         buffer.close()
-        offers = f"{namespace_key(namespace)}:offer:*"
+        offers = f"{offer_token_prefix(namespace)}*"
         assert len(store.keys(offers)) == 1  # its token, by which a retried offer knows it landed
-        store.set(f"{namespace_key(namespace)}x:offer:t", "1")  # another namespace's, which stays
+        # Another job's buffer, whose hash once began with this job's token prefix: it stays.
+        rival = RedisBuffer.from_url(redis_server, f"{namespace}:offer:x", 0.5)
+        assert rival.offer(BufferEntry("sample-1", "text", [1, 2], 1.0, 1, 0.0))
         with pytest.raises(JobConflict, match="still PENDING; delete it once the driver exits"):
             service.delete(job.id)  # the registry says succeeded; the driver has not exited yet
         service.launcher.status_of[resumed.submission_id] = DriverStatus("SUCCEEDED", True)
@@ -125,7 +127,9 @@ def test_a_finished_job_is_deleted_with_its_buffer_and_every_attempts_submission
         assert store.hget(builds, str(job.config["policy"]["cache_dir"] + "/default")) == job.id.encode()
         service.delete(job.id)
         assert not store.exists(namespace_key(namespace)) and store.keys(offers) == []
-        assert store.exists(f"{namespace_key(namespace)}x:offer:t")
+        assert len(rival) == 1 and len(store.keys(f"{offer_token_prefix(rival.namespace)}*")) == 1
+        rival.clear()
+        rival.close()
         assert job.id.encode() not in store.hvals(builds)  # its toy build claim, which no other job shares
     finally:
         store.close()
