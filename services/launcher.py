@@ -485,9 +485,8 @@ class JobService:
 
     def cancel(self, job_id: str, force: bool = False) -> JobRecord:
         record = self.get(job_id)
-        if record.state not in ACTIVE_STATES:
-            raise JobConflict(f"job {job_id} is already {record.state}")
-        self.registry.request_cancel(job_id)
+        if record.state not in ACTIVE_STATES or not self.registry.request_cancel(job_id):
+            raise JobConflict(f"job {job_id} is already {self.registry.get(job_id).state}")
         # The attempt the flag reached (a resume may have come since the read), and only while the flag
         # stands: an attempt that ended on it and a resume after (which clears it) leave nothing to stop.
         record = self.registry.get(job_id)

@@ -488,15 +488,17 @@ class JobRegistry:
         """Jobs in the listing (`list`'s ids, read or not)."""
         return int(self._call(lambda: self._client.zcard(f"{self._prefix}:jobs")))
 
-    def transition(self, job_id: str, from_states: Iterable[str], to_state: JobState, *,
+    def transition(self, job_id: str, from_states: Iterable[str], to_state: JobState | None, *,
                    where: dict[str, Any] | None = None, op: str | None = None, **fields: Any) -> bool:
-        """Set `state = to_state` (and `fields`) iff the job is in `from_states` and each field named
-        in `where` holds its value; False otherwise. `op` names the write (a fresh id if not given):
-        the same `op` again, after a reply lost with the write applied, is True, not a conflict with
-        its own write; a caller that retries a transition itself passes one `op` to every try."""
+        """Set `state = to_state` (and `fields`; `to_state` None: `fields` alone) iff the job is in
+        `from_states` and each field named in `where` holds its value; False otherwise. `op` names the
+        write (a fresh id if not given): the same `op` again, after a reply lost with the write
+        applied, is True, not a conflict with its own write; a caller that retries a transition
+        itself passes one `op` to every try."""
         allowed = [json.dumps(s) for s in from_states]
         conditions = _encode(where or {})
-        changes = _encode({"state": to_state, "updated_at": time.time(), **fields})
+        state = {} if to_state is None else {"state": to_state}
+        changes = _encode({**state, "updated_at": time.time(), **fields})
         args = [op or uuid.uuid4().hex, len(allowed), *allowed, len(conditions)]
         for name, value in [*conditions.items(), *changes.items()]:
             args += [name, value]
@@ -601,8 +603,12 @@ class JobRegistry:
         if found:
             self._client.delete(*found)
 
-    def request_cancel(self, job_id: str) -> None:
-        self.update(job_id, cancel_requested=True)
+    def request_cancel(self, job_id: str) -> bool:
+        """Raise the job's cancel flag iff it is active, in one step; whether it did. (An unchecked
+        write raised it on a job whose driver had ended since the caller read it: a finished job
+        kept a flag that only an active one may hold, and the cancel answered 200, not 409; found by
+        review.)"""
+        return self.transition(job_id, ACTIVE_STATES, None, cancel_requested=True)
 
     def cancel_requested(self, job_id: str) -> bool:
         raw = self._call(lambda: self._client.hget(self._job_key(job_id), "cancel_requested"))

@@ -546,6 +546,27 @@ def test_a_listings_copy_from_before_a_cancel_ends_the_job_cancelled_not_failed(
     assert (after.state, after.error, after.cancel_requested) == ("cancelled", None, True)
 
 
+def test_a_cancel_whose_job_ended_after_its_read_is_a_conflict_and_leaves_no_flag(service):
+    """Found by review: cancel read the job running; its driver recorded `succeeded` before the flag
+    was written, and the unchecked write gave a finished job the flag and the client a 200."""
+    job = _submit(service, "just-done")
+    service.registry.transition(job.id, ["queued"], "running", driver_pid=111)
+    get = service.registry.get
+
+    def driver_finishes_after_the_read(job_id):
+        record = get(job_id)
+        if record.state == "running":
+            service.registry.transition(job_id, ["running"], "succeeded")
+        return record
+
+    service.registry.get = driver_finishes_after_the_read
+    with pytest.raises(JobConflict, match=f"job {job.id} is already succeeded"):
+        service.cancel(job.id)
+    service.registry.get = get
+    after = service.get(job.id)
+    assert (after.state, after.cancel_requested, service.launcher.stopped) == ("succeeded", False, [])
+
+
 def test_a_force_cancel_stops_the_attempt_it_flags_not_the_one_it_read(service):
     """Cancel reads attempt 1 running; before it acts, attempt 1 fails and a resume starts attempt 2.
     The cancel stopped attempt 1's (gone) driver and left attempt 2 to the flag alone."""
@@ -558,7 +579,7 @@ def test_a_force_cancel_stops_the_attempt_it_flags_not_the_one_it_read(service):
         second = service.resume(job_id)
         service.registry.transition(job_id, ["queued"], "running", where={"submission_id": second.submission_id},
                                     driver_pid=222)
-        request_cancel(job_id)
+        return request_cancel(job_id)
 
     service.registry.request_cancel = attempt_2_runs_first
     service.cancel(job.id, force=True)
@@ -575,11 +596,12 @@ def test_a_cancel_whose_attempt_ended_before_it_acted_leaves_the_next_attempt_al
     request_cancel = service.registry.request_cancel
 
     def flag_then_attempt_1_ends_and_2_starts(job_id):
-        request_cancel(job_id)
+        raised = request_cancel(job_id)
         service.registry.transition(job_id, ["running"], "cancelled")  # attempt 1's driver, on the flag
         second = service.resume(job_id)
         service.registry.transition(job_id, ["queued"], "running", where={"submission_id": second.submission_id},
                                     driver_pid=222)
+        return raised
 
     service.registry.request_cancel = flag_then_attempt_1_ends_and_2_starts
     after = service.cancel(job.id, force=True)

@@ -254,8 +254,16 @@ def test_a_job_removed_between_any_two_of_a_writes_calls_is_left_whole_or_gone(r
 def test_cancel_flag(registry):
     job = _job(registry)
     assert registry.cancel_requested(job.id) is False
-    registry.request_cancel(job.id)
-    assert registry.cancel_requested(job.id) is True
+    assert registry.request_cancel(job.id) is True
+    assert registry.cancel_requested(job.id) is True and registry.get(job.id).state == "queued"
+    ended = _job(registry, "ended")
+    assert registry.transition(ended.id, ["queued"], "running")
+    assert registry.request_cancel(ended.id) is True and registry.get(ended.id).state == "running"
+    for state in ("succeeded", "failed", "cancelled"):  # an ended job never holds the flag
+        job = _job(registry, state)
+        assert registry.transition(job.id, ["queued"], state)
+        assert registry.request_cancel(job.id) is False
+        assert registry.cancel_requested(job.id) is False and registry.get(job.id).state == state
     with pytest.raises(JobNotFound):
         registry.cancel_requested("missing")
 
