@@ -19,7 +19,9 @@
   then the buffer's offer tokens go, and the launcher forgets every attempt's submission (Ray
   deletes its job records). Files on disk stay: the out_dir, the toy build and the drivers' logs.
 - list: jobs newest first, each refreshed (below); filtered by state, the filter sees the refreshed
-  state and the offset counts matching jobs only (the registry is read a page at a time).
+  state and the offset counts matching jobs only (the registry is read a page at a time, each page
+  from where the last ended, so jobs created or deleted meanwhile shift nothing); a job deleted
+  while the listing reads it is left out.
 - logs: the tail of an attempt's driver log, from the launcher (Ray's job log, or the subprocess
   launcher's file); NoLogs (404) where there is none, ClusterUnavailable (503) where Ray cannot tell.
 - refresh: a job the registry calls active whose driver the launcher reports finished (killed,
@@ -52,11 +54,12 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Collection, Protocol
+from typing import Collection, Iterable, Iterator, Protocol
 
 from buffer.redis_buffer import namespace_key, offer_token_prefix
 from qsgrpo.config import JobConfig
-from services.registry import ACTIVE_STATES, MAX_ERROR_CHARS, TERMINAL_STATES, JobRecord, JobRegistry
+from services.registry import (ACTIVE_STATES, MAX_ERROR_CHARS, TERMINAL_STATES, JobNotFound, JobRecord,
+                               JobRegistry)
 from services.settings import Settings
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -424,13 +427,13 @@ class JobService:
     def list(self, limit: int = 100, offset: int = 0, states: Collection[str] | None = None) -> list[JobRecord]:
         """Jobs newest first, each reconciled with its driver (`refresh`). With `states`, only those in
         one of them once reconciled, `offset` counting only those: the registry is read a page at a
-        time until `limit` are found or the listing ends."""
+        time (`list_after`'s cursor) until `limit` are found or the listing ends."""
         if states is None:
-            return [self.refresh(r) for r in self.registry.list(limit, offset)]
-        found, skip, start, page = [], offset, 0, max(limit, LIST_PAGE)
-        while start < self.registry.count():
-            for record in self.registry.list(page, start):
-                record = self.refresh(record)  # may ask the launcher: none once the page is full
+            return list(self._refreshed(self.registry.list(limit, offset)))
+        found, skip, cursor, page = [], offset, None, max(limit, LIST_PAGE)
+        while True:
+            records, cursor = self.registry.list_after(page, cursor)
+            for record in self._refreshed(records):  # may ask the launcher: none once the page is full
                 if record.state not in states:
                     continue
                 if skip:
@@ -439,8 +442,17 @@ class JobService:
                 found.append(record)
                 if len(found) == limit:
                     return found
-            start += page
-        return found
+            if cursor is None:
+                return found
+
+    def _refreshed(self, records: Iterable[JobRecord]) -> Iterator[JobRecord]:
+        """`refresh` of each record, less those deleted since they were read (a listing's 404 before:
+        a job read as running, then ended and deleted, failed its refresh; found by review)."""
+        for record in records:
+            try:
+                yield self.refresh(record)
+            except JobNotFound:
+                continue
 
     def metrics(self, job_id: str) -> list[dict]:
         """The per-iteration series of an existing job (JobNotFound otherwise, not an empty list)."""

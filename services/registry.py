@@ -466,8 +466,32 @@ class JobRegistry:
 
     def list(self, limit: int = 100, offset: int = 0) -> list[JobRecord]:
         """Jobs newest first."""
-        ids = self._call(lambda: self._client.zrevrange(f"{self._prefix}:jobs", offset, offset + limit - 1))
+        return self._records(self._call(lambda: self._client.zrevrange(f"{self._prefix}:jobs", offset,
+                                                                         offset + limit - 1)))
 
+    def list_after(self, limit: int, cursor: tuple[float, str] | None = None
+                   ) -> tuple[list[JobRecord], tuple[float, str] | None]:
+        """Up to `limit` jobs newest first, from just after `cursor` (from the newest where None), and
+        the cursor to pass for the next ones (None once the listing has ended). A cursor is the index
+        position (creation time, id) of the last job read; unlike an offset, it does not shift when
+        jobs are created or deleted between two calls, which repeated or skipped a job of one
+        listing by state (`JobService.list`; found by review)."""
+        key = f"{self._prefix}:jobs"
+
+        def read() -> list[tuple[bytes, float]]:
+            if cursor is None:
+                return self._client.zrevrange(key, 0, limit - 1, withscores=True)
+            score, last = cursor
+            ties = self._client.zcount(key, score, score)  # the index orders ties by id, descending
+            pairs = self._client.zrevrangebyscore(key, score, "-inf", start=0, num=limit + ties, withscores=True)
+            return [(m, s) for m, s in pairs if s < score or _text(m) < last][:limit]
+
+        pairs = self._call(read)
+        after = (pairs[-1][1], _text(pairs[-1][0])) if len(pairs) == limit else None
+        return self._records([m for m, _ in pairs]), after
+
+    def _records(self, ids: list) -> list[JobRecord]:
+        """The records of `ids`, in their order, less those gone or unreadable."""
         def read() -> list:
             pipe = self._client.pipeline(transaction=False)
             for job_id in ids:
@@ -483,10 +507,6 @@ class JobRegistry:
             except ValueError as exc:  # one unreadable record must not hide every other job
                 log.warning("job record %s is unreadable, left out of the list: %s", _text(job_id), exc)
         return records
-
-    def count(self) -> int:
-        """Jobs in the listing (`list`'s ids, read or not)."""
-        return int(self._call(lambda: self._client.zcard(f"{self._prefix}:jobs")))
 
     def transition(self, job_id: str, from_states: Iterable[str], to_state: JobState | None, *,
                    where: dict[str, Any] | None = None, op: str | None = None, **fields: Any) -> bool:

@@ -176,6 +176,41 @@ def test_a_listing_by_state_reads_jobs_as_reconciled_and_pages_among_the_matches
     assert names(states={"cancelled"}, limit=1) == ["j6"] and refreshed == ["j6"]  # not the page's rest
 
 
+def test_a_listing_leaves_out_a_job_deleted_while_it_was_read_and_repeats_none_created_meanwhile(service,
+                                                                                                monkeypatch):
+    """Found by review: a job read as running whose driver then ended and which a client then deleted
+    failed its refresh, and the whole GET /jobs with it (404); and a listing by state, which reads the
+    registry a page at a time, repeated a job when one was created between two pages."""
+    monkeypatch.setattr(launcher_module, "LIST_PAGE", 2)
+    jobs = [_submit(service, f"j{i}") for i in range(5)]
+    for job in jobs:
+        assert service.registry.transition(job.id, ["queued"], "running")
+    doomed = jobs[3]
+    status = service.launcher.status
+
+    def ended_and_deleted_meanwhile(submission_id, driver_pid=None):
+        if submission_id == doomed.submission_id:
+            assert service.registry.transition(doomed.id, ["running"], "succeeded")
+            assert service.registry.delete(doomed.id, ["succeeded"])
+            return DriverStatus("UNKNOWN", False, "no record")  # Ray forgot it with the job
+        return status(submission_id, driver_pid)
+
+    service.launcher.status = ended_and_deleted_meanwhile
+    names = [r.name for r in service.list()]
+    assert names == ["j4", "j2", "j1", "j0"]
+    list_after, pages = service.registry.list_after, []
+
+    def a_job_is_created_before_each_later_page(limit, cursor=None):
+        if cursor is not None:
+            _submit(service, f"new{len(pages)}")
+        pages.append(cursor)
+        return list_after(limit, cursor)
+
+    service.launcher.status = status
+    service.registry.list_after = a_job_is_created_before_each_later_page
+    assert [r.name for r in service.list(limit=2, offset=2, states={"running"})] == ["j1", "j0"] and len(pages) == 2
+
+
 def test_a_resume_that_lands_before_a_delete_wins_and_the_job_stays(service):
     job = _submit(service, "contested")
     service.launcher.status_of[job.submission_id] = DriverStatus("FAILED", True, "exit code 1")

@@ -251,6 +251,39 @@ def test_a_job_removed_between_any_two_of_a_writes_calls_is_left_whole_or_gone(r
         reg.close()
 
 
+def test_a_cursor_listing_pages_through_every_job_once_while_jobs_come_and_go(registry, monkeypatch):
+    """`list_after` pages newest first by (creation time, id), ties included (equal creation times
+    order by id, descending, as the index does), and a page after jobs were created or deleted
+    neither repeats nor skips one of the jobs that were there all along."""
+    from services import registry as registry_module
+
+    clock = iter([1.0, 2.0, 2.0, 2.0, 2.0, 2.0, 3.0, 4.0])
+    monkeypatch.setattr(registry_module.time, "time", lambda: next(clock))
+    jobs = [_job(registry, f"j{i}") for i in range(8)]
+    monkeypatch.undo()
+    expected = [r.id for r in registry.list()]
+    assert expected[:2] == [jobs[7].id, jobs[6].id] and expected[-1] == jobs[0].id
+    assert expected[2:7] == sorted((j.id for j in jobs[1:6]), reverse=True)
+    for size in (1, 2, 3, 8, 9):
+        seen, cursor = [], None
+        while True:
+            page, cursor = registry.list_after(size, cursor)
+            assert len(page) <= size
+            seen += [r.id for r in page]
+            if cursor is None:
+                break
+        assert seen == expected, size
+    page, cursor = registry.list_after(3)
+    newer = _job(registry, "newer")  # shifted every offset by one
+    gone = registry.list_after(1, cursor)[0][0].id  # the next one, deleted before the next page is read
+    assert registry.transition(gone, ["queued"], "failed") and registry.delete(gone, TERMINAL_STATES)
+    rest = []
+    while cursor is not None:
+        more, cursor = registry.list_after(3, cursor)
+        rest += [r.id for r in more]
+    assert [r.id for r in page] + rest == [i for i in expected if i != gone] and newer.id not in rest
+
+
 def test_cancel_flag(registry):
     job = _job(registry)
     assert registry.cancel_requested(job.id) is False
