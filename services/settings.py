@@ -8,7 +8,7 @@ pydantic model over `os.environ` rather than pydantic-settings, which is not a p
 |-------------------------|----------------------------|------------------------------------------------------|
 | QSGRPO_REDIS_URL        | redis://127.0.0.1:6379/0   | the job registry (and the jobs' Redis buffer)        |
 | QSGRPO_REDIS_PREFIX     | qsgrpo                     | namespace of every registry key                      |
-| QSGRPO_API_TOKEN        | unset                      | bearer token; auth is on exactly when it is set      |
+| QSGRPO_API_TOKEN        | unset                      | bearer token (visible ASCII); auth is on when set    |
 | QSGRPO_HOST             | 127.0.0.1                  | API bind address (never 0.0.0.0 unless configured)   |
 | QSGRPO_PORT             | 8000                       | API port                                             |
 | QSGRPO_DATA_ROOT        | ./data                     | every path in a job config must resolve inside it    |
@@ -65,7 +65,16 @@ class Settings(BaseModel):
     @field_validator("api_token", mode="before")
     @classmethod
     def _empty_token_is_none(cls, value: object) -> object:
-        return None if value in ("", None) else value
+        """None for an empty token; otherwise it must be visible ASCII. A client's header carries it
+        byte for byte, which the middleware compares as bytes and FastAPI as Latin-1 text: a token
+        with another character could match neither, and every request was a 401 (found by review)."""
+        if value in ("", None):
+            return None
+        text = value.get_secret_value() if isinstance(value, SecretStr) else value
+        if isinstance(text, str) and not all("!" <= c <= "~" for c in text):
+            raise ValueError("api_token must be visible ASCII (no spaces, no other characters): an HTTP "
+                             "header carries it byte for byte")
+        return value
 
     @field_validator("redis_url")
     @classmethod

@@ -255,6 +255,22 @@ def test_only_readiness_asks_redis_so_a_redis_outage_does_not_fail_liveness(api_
     assert back.status_code == 200 and back.json() == {"status": "ok", "redis": True}
 
 
+def test_a_token_of_every_visible_ascii_character_passes_both_checks(api_factory):
+    """The middleware compares the header's bytes, `require_token` FastAPI's text of it: a token the
+    settings accept (visible ASCII) passes both, and a request without it neither."""
+    token = "".join(map(chr, range(33, 127)))
+    api = api_factory(ray=False, QSGRPO_API_TOKEN=token)
+    try:
+        with api.client(token=token) as client:
+            listed = client.get("/jobs")
+        with api.client(token=token[:-1]) as client:
+            refused = client.get("/jobs")
+    finally:
+        api.stop()
+    assert listed.status_code == 200 and listed.json() == {"jobs": []}
+    assert refused.status_code == 401
+
+
 def test_unauthenticated_malformed_body_gets_401_not_422(live):
     with live.client(token=None) as client:
         assert client.post("/jobs", json={"iterations": 0}).status_code == 401

@@ -37,6 +37,18 @@ def test_bad_values_are_refused(name, value):
     assert info.value.errors()[0]["loc"] == (name.removeprefix("QSGRPO_").lower(),)
 
 
+@pytest.mark.parametrize("token", ["pässwort", "two words", "tab\tbed", "日本"])
+def test_an_api_token_a_header_cannot_carry_byte_for_byte_is_refused_at_start_unechoed(token):
+    """Found by review: a token with a character outside visible ASCII matched no request, since the
+    middleware compares the header's bytes and FastAPI its Latin-1 text (every route a 401)."""
+    with pytest.raises(ValidationError) as info:
+        Settings.from_env({"QSGRPO_API_TOKEN": token})
+    assert info.value.errors()[0]["loc"] == ("api_token",) and "visible ASCII" in str(info.value)
+    assert token not in str(info.value)
+    visible = "".join(map(chr, range(33, 127)))
+    assert Settings.from_env({"QSGRPO_API_TOKEN": visible}).api_token.get_secret_value() == visible
+
+
 def test_the_queued_grace_must_outlast_a_ray_submission():
     """A queued job unknown to the cluster may be a submission still on its way for up to
     ray_timeout_s; a grace no longer than that would fail it."""
