@@ -8,7 +8,8 @@ the route can answer 422 naming the field. Rules:
   A body's path is never home-expanded (`~user` names this machine's accounts, and an unknown one
   made `Path.expanduser` raise: a 500 found by tests/reliability/test_api_fuzz.py); a path starting
   with `~`, holding a NUL or a lone surrogate (not encodable for the file system), longer than
-  `MAX_PATH_CHARS` or with a component over 255 bytes is refused the same way, with a reason.
+  `MAX_PATH_CHARS`, with a component over 255 bytes or, once resolved, over
+  `MAX_RESOLVED_PATH_BYTES` is refused the same way, with a reason.
 - `out_dir` left unset becomes `jobs/<job id>`, so two jobs never share checkpoints by accident
   (the config's default `runs/toy-qs-grpo` is meant for the one-process CLI). A body's `out_dir`
   may not be the data root, `jobs/` or another job's `jobs/<id>`: a fresh job clears its
@@ -63,6 +64,10 @@ def _error(loc: tuple[str, ...], msg: str, kind: str, value: Any) -> dict[str, A
 
 MAX_PATH_CHARS = 1024
 MAX_COMPONENT_BYTES = 255  # NAME_MAX of common Linux file systems
+# Of a path once resolved under the data root: Linux's PATH_MAX (4096) less room for what a job
+# writes below it. A path of 1024 characters may be 4096 bytes of UTF-8, and one that long made
+# every check of it raise ENAMETOOLONG: a 500 (found by review).
+MAX_RESOLVED_PATH_BYTES = 3072
 
 
 def path_problem(value: str) -> tuple[str, str] | None:
@@ -223,6 +228,10 @@ def confine_job_config(config: JobConfig, data_root: Path, job_id: str) -> tuple
             errors.append(_error(loc, problem[1], problem[0], value))
         elif resolved is None:
             errors.append(_error(loc, f"path must lie inside the data root {root}", "path_outside_data_root", value))
+        elif (size := len(bytes(resolved))) > MAX_RESOLVED_PATH_BYTES:
+            errors.append(_error(loc, f"path is {size} bytes once resolved under the data root; at most "
+                                      f"{MAX_RESOLVED_PATH_BYTES} leave room for the files a job writes below it",
+                                 "path_too_long", value))
         elif (kind := wrong_kind(loc, resolved)) is not None:
             errors.append(_error(loc, kind[1], kind[0], value))
         elif loc == ("out_dir",) and not own_out_dir(root, resolved, job_id):

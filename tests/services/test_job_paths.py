@@ -61,6 +61,27 @@ def test_a_component_may_be_255_bytes_of_utf_8_and_no_more(tmp_path):
     assert [(e["loc"], e["type"]) for e in errors] == [(["body", "policy", "cache_dir"], "path_too_long")]
 
 
+def test_a_path_too_long_once_resolved_is_a_422_not_an_os_error(tmp_path):
+    """Found by review: 1023 characters of 4-byte UTF-8 (16 components of 252 bytes) passed the
+    character and component limits, and checking it raised ENAMETOOLONG (a 500)."""
+    from services.paths import MAX_RESOLVED_PATH_BYTES
+
+    root = tmp_path / "data"
+    root.mkdir()
+    long = "/".join(["\U0001f600" * 63] * 16)
+    assert len(long) == 1023 and len(long.encode()) == 4047
+    for body in ({"out_dir": long}, {"policy": {"cache_dir": long}}, {"data": {"hard_split": long}}):
+        _, errors = confine_job_config(JobConfig.model_validate(body), root, "x")
+        assert [e["type"] for e in errors] == ["path_too_long"] and "bytes once resolved" in errors[0]["msg"], body
+    room = MAX_RESOLVED_PATH_BYTES - len(bytes(root)) - 1  # the most a relative path may add
+    parts = (room - 1) // 201  # of 200 bytes and a slash, then one of 1 to 201 bytes
+    fits = "/".join(["\U0001f600" * 50] * parts + ["b" * (room - 201 * parts)])
+    confined, errors = confine_job_config(JobConfig(out_dir=fits), root, "x")
+    assert errors == [] and len(confined.out_dir.encode()) == MAX_RESOLVED_PATH_BYTES
+    _, errors = confine_job_config(JobConfig(out_dir=fits + "c"), root, "x")
+    assert [e["type"] for e in errors] == ["path_too_long"]
+
+
 def test_buffer_url_cannot_be_chosen_by_the_body(tmp_path):
     _, errors = confine_job_config(JobConfig.model_validate({"buffer": {"url": "redis://evil:1/0"}}), tmp_path, "x")
     assert [e["loc"] for e in errors] == [["body", "buffer", "url"]]
