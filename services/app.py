@@ -121,6 +121,15 @@ def _error(status: int) -> Callable:
     return handler
 
 
+async def _launch_failed(request: Request, exc: LaunchError) -> JSONResponse:
+    """503; where the job was registered before its launch failed, the body names it (`id`), as a 201
+    would: found by review, a client retrying the same body met its own job's out_dir claim (422),
+    and one with no out_dir left another failed job on each try, neither told which job it had made."""
+    body = {"detail": str(exc), **({} if exc.job_id is None else {"id": exc.job_id})}
+    headers = {} if exc.job_id is None else {"Location": f"/jobs/{exc.job_id}"}
+    return JSONResponse(body, status_code=503, headers=headers)
+
+
 def json_safe(value: Any, depth: int = 0) -> Any:
     """`value` with every string UTF-8-encodable and cut to `MAX_ECHO_CHARS` (bytes, a body of another
     content type, decoded with escapes first), every float finite, and dicts and lists nested deeper
@@ -166,7 +175,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(RequestValidationError, _invalid_request)
     app.add_exception_handler(JobNotFound, _error(404))
     app.add_exception_handler(JobConflict, _error(409))
-    app.add_exception_handler(LaunchError, _error(503))
+    app.add_exception_handler(LaunchError, _launch_failed)
     app.add_exception_handler(NoLogs, _error(404))
     app.add_exception_handler(ClusterUnavailable, _error(503))
     app.add_exception_handler(redis.exceptions.ConnectionError, _registry_down)

@@ -74,7 +74,12 @@ class JobConflict(Exception):
 
 
 class LaunchError(Exception):
-    """The launcher could not start the job's driver."""
+    """The launcher could not start the job's driver. `job_id`: the job a submission registered before
+    its launch failed (the job stays, `failed` and resumable), so that the 503 can name it."""
+
+    def __init__(self, message: str, job_id: str | None = None):
+        super().__init__(message)
+        self.job_id = job_id
 
 
 class NoLogs(LookupError):
@@ -321,14 +326,14 @@ class SubprocessLauncher:
         self._procs: dict[str, subprocess.Popen] = {}
 
     def submit(self, job_id: str, submission_id: str, *, resume: bool, name: str) -> None:
-        self._log_dir.mkdir(parents=True, exist_ok=True)
         command = [sys.executable, *driver_command(job_id, submission_id, resume)[1:]]
-        with open(self._log_dir / f"{submission_id}.log", "ab") as out:
-            try:
+        try:  # its log file too: one that cannot be made was a 500, the job left queued (found by review)
+            self._log_dir.mkdir(parents=True, exist_ok=True)
+            with open(self._log_dir / f"{submission_id}.log", "ab") as out:
                 proc = subprocess.Popen(command, env=subprocess_env(self._env), cwd=PROJECT_ROOT,
                                         stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
-            except OSError as exc:
-                raise LaunchError(f"could not start the driver: {exc}") from exc
+        except OSError as exc:
+            raise LaunchError(f"could not start the driver: {exc}") from exc
         self._procs[submission_id] = proc
         # Reaped as soon as it exits: `status` polls only active jobs, and a driver that records its
         # own end stays a zombie otherwise. The exit code stays on `proc` for `status`.
@@ -407,7 +412,11 @@ class JobService:
         sid = submission_id(record, 1)
         if self.registry.transition(record.id, ["queued"], "queued", where={"attempts": 0, "submission_id": None},
                                     submission_id=sid, attempts=1, resume=False):
-            self._start(record, sid, resume=False)
+            try:
+                self._start(record, sid, resume=False)
+            except LaunchError as exc:  # the reply names the job: its out_dir is its own, and it can be resumed
+                raise LaunchError(f"job {record.id} is registered, and failed: its driver could not be started "
+                                  f"({exc}); resume it with POST /jobs/{record.id}/resume", record.id) from exc
         return self.registry.get(record.id)
 
     def _start(self, record: JobRecord, sid: str, resume: bool) -> None:

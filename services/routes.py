@@ -88,7 +88,9 @@ def livez() -> Liveness:
 
 @jobs_router.post("", status_code=status.HTTP_201_CREATED, response_model=JobCreated,
                   responses={400: {"description": "Body is not UTF-8 text, or a bad Content-Length"},
-                             413: {"description": "Body too large"}, 503: {"description": "Cannot launch"}})
+                             413: {"description": "Body too large"},
+                             503: {"description": "Cannot launch; a job registered first stays, failed and "
+                                                  "resumable, and `id` (and the Location header) name it"}})
 def create_job(config: JobConfig, settings: SettingsDep, jobs: JobsDep) -> JobCreated:
     job_id = new_job_id()
     confined, errors = confine_job_config(config, settings.data_root, job_id)

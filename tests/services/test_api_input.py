@@ -135,6 +135,8 @@ def test_an_out_dir_is_one_jobs_only(api_factory):
         first = client.post("/jobs", json={"out_dir": "runs/shared"})
         assert first.status_code == 503, first.text  # registered, then its launch failed
         [job] = client.get("/jobs").json()["jobs"]
+        assert first.json()["id"] == job["id"] and first.headers["location"] == f"/jobs/{job['id']}"
+        assert job["state"] == "failed" and f"resume it with POST /jobs/{job['id']}/resume" in first.json()["detail"]
         for spelling in ("runs/shared", "runs/shared/../shared/.", str(api.data_root / "runs" / "shared")):
             errors = _errors(client.post("/jobs", json={"out_dir": spelling}))
             assert [(tuple(e["loc"]), e["type"]) for e in errors] == [(("body", "out_dir"), "out_dir_taken")]

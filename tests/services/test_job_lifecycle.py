@@ -248,10 +248,15 @@ def test_logs_are_the_latest_attempts_unless_another_is_named(service):
 
 def test_a_failed_submission_records_the_job_failed(service):
     service.launcher.fail_next = True
-    with pytest.raises(LaunchError):
+    with pytest.raises(LaunchError) as failed:
         _submit(service, "unlucky")
     (record,) = service.list()
     assert record.state == "failed" and record.error == "cluster full" and record.submission_id.endswith("-1")
+    assert failed.value.job_id == record.id and f"POST /jobs/{record.id}/resume" in str(failed.value)
+    service.launcher.fail_next = True
+    with pytest.raises(LaunchError) as again:  # a resume's launch: the job is the caller's already
+        service.resume(record.id)
+    assert again.value.job_id is None and str(again.value) == "cluster full"
 
 
 def test_unknown_driver_status_leaves_the_record_alone(service):

@@ -7,7 +7,9 @@ import subprocess
 import sys
 import time
 
-from services.launcher import UNKNOWN, RayJobLauncher, SubprocessLauncher, driver_env
+import pytest
+
+from services.launcher import UNKNOWN, LaunchError, RayJobLauncher, SubprocessLauncher, driver_env
 from services.settings import Settings
 
 
@@ -26,6 +28,17 @@ def test_a_subprocess_driver_that_exits_1_is_reported_failed(tmp_path):
         assert time.monotonic() < deadline, status
         time.sleep(0.1)
     assert (status.state, status.message) == ("FAILED", "driver exit code 1")
+
+
+def test_a_log_file_that_cannot_be_made_is_a_launch_error(tmp_path):
+    """Found by review: the log directory and file were made outside the launch's error handling,
+    so an OSError there was a 500 and left the job queued with no driver until its grace ran out."""
+    (tmp_path / "logs").write_text("a file where the log directory goes")
+    with pytest.raises(LaunchError, match="could not start the driver"):
+        SubprocessLauncher({}, tmp_path / "logs").submit("j", "qsgrpo-x-j-1", resume=False, name="x")
+    (tmp_path / "dir" / "qsgrpo-x-j-1.log").mkdir(parents=True)  # the log's name taken by a directory
+    with pytest.raises(LaunchError, match="could not start the driver"):
+        SubprocessLauncher({}, tmp_path / "dir").submit("j", "qsgrpo-x-j-1", resume=False, name="x")
 
 
 def test_a_driver_started_by_an_earlier_api_process_is_stopped_by_its_pid(tmp_path):
