@@ -19,6 +19,9 @@ Contracts and settled points:
 - `max_tokens` bounds the whole response: a node's suffix gets what its units left. A child whose
   units already fill `max_tokens` (a suffix cut off right at `</think_step>`) is a leaf: marked
   expanded when it is made, so selection never spends a simulation on a node with no token left.
+  So is a child made of a whole suffix that the engine ended for its length: the engine may have
+  less room than the budget (`VLLMEngine` cuts a request at the model's context), and such a child
+  was selected, given B empty completions, and scored B zero-reward responses (found by review).
 - Stats: `cached_prefix_tokens` sums `Completion.cached_tokens`; `prefix_tokens` sums the length of
   the prefix each completion continued, as the engine counted it (`Completion.prompt_tokens`: a VLM
   prompt's frames expand, and the cached count is of the expanded prompt), so their ratio is the
@@ -151,9 +154,9 @@ class _Search:
     def absorb(self, node: Node, completions: Sequence[Completion]) -> None:
         """Expansion bookkeeping, scoring and backpropagation of one simulation."""
         edges = self.tree.expand(node, completions)
-        for edge in edges:
-            if edge is not None and len(edge.child.unit_ids) >= self.config.max_tokens:
-                edge.child.expanded = True  # no token left for a suffix (module docstring)
+        for completion, edge in zip(completions, edges):
+            if edge is not None and self._no_room_below(node, edge.child, completion):
+                edge.child.expanded = True
         for completion, edge in zip(completions, edges):
             text = node.unit_text + completion.text
             response = make_response(node.unit_ids, node.unit_logprobs, node.unit_text, completion,
@@ -174,6 +177,14 @@ class _Search:
             self.done = True
         if self.stats.simulations >= self.config.k:
             self.done = True
+
+    def _no_room_below(self, node: Node, child: Node, completion: Completion) -> bool:
+        """Whether `child` has no token left for a suffix (module docstring): its units fill
+        `max_tokens`, or they hold all of `completion`, which the engine ended for its length."""
+        if len(child.unit_ids) >= self.config.max_tokens:
+            return True
+        whole = len(child.unit_ids) - len(node.unit_ids) >= len(completion.token_ids)
+        return completion.finish_reason == "length" and whole
 
     def result(self) -> SearchResult:
         self.stats.nodes = self.tree.num_nodes

@@ -41,19 +41,21 @@ class Scripted:
 
     token_ids: tuple[int, ...]
     logprobs: tuple[float, ...] | None = None
+    finish_reason: str = "stop"
 
     def completion(self, cached: int, version: int) -> Completion:
         lps = self.logprobs if self.logprobs is not None else (-0.5,) * len(self.token_ids)
         assert len(lps) == len(self.token_ids), "scripted logprobs must match tokens"
         return Completion(token_ids=list(self.token_ids), text=decode(self.token_ids), logprobs=list(lps),
-                          finish_reason="stop", cached_tokens=cached, version=version)
+                          finish_reason=self.finish_reason, cached_tokens=cached, version=version)
 
 
-def s(*parts: Sequence[int], lp: float | Sequence[float] = -0.5) -> Scripted:
-    """Scripted completion from token parts; `lp` one log-prob for all tokens or one per token."""
+def s(*parts: Sequence[int], lp: float | Sequence[float] = -0.5, finish: str = "stop") -> Scripted:
+    """Scripted completion from token parts; `lp` one log-prob for all tokens or one per token;
+    `finish` its finish reason ("length": the engine cut it)."""
     ids = tuple(t for p in parts for t in p)
     lps = (float(lp),) * len(ids) if isinstance(lp, (int, float)) else tuple(lp)
-    return Scripted(ids, lps)
+    return Scripted(ids, lps, finish)
 
 
 def reward_by_meta(table: dict[int, float], default: float = 0.0) -> Callable[[str], float]:

@@ -185,6 +185,23 @@ def test_a_child_whose_units_fill_max_tokens_is_a_leaf_never_sampled():
     assert sorted(r.reward for r in result.omega_mcts) == [0.0, 0.9, 0.9, 1.0]
 
 
+def test_a_child_holding_a_whole_suffix_the_engine_cut_for_length_is_a_leaf():
+    """The engine may have less room than max_tokens (VLLMEngine cuts a request at the model's
+    context). A root suffix it cut right at `</think_step>` made a child with no room: selected, it
+    got B empty completions, B zero-reward responses on the path (found by review). A child of a
+    suffix cut later (`A` then more) or of one that stopped keeps its room."""
+    full, cut = unit(11, 12, 13, 14, 15), A + [20, 21]
+    script = {P: [s(full, finish="length"), s(cut, finish="length"), s(B, terminal(50)), s(C)],
+              P + tuple(A): [s(terminal(52))] * 4, P + tuple(B): [s(terminal(53))] * 4,
+              P + tuple(C): [s(terminal(54))] * 4}
+    engine = ScriptedEngine(script)
+    (result,) = search_many(engine, [task()], config(b=4, k=5, max_tokens=64))
+    asked = [r.prefix_ids for call in engine.sample_calls for r in call]
+    assert sorted(asked) == sorted([P, P + tuple(A), P + tuple(B), P + tuple(C)])  # never P + full
+    assert result.stats.simulations == 4 and result.stats.exhausted
+    assert len(result.omega_mcts) == 16 and result.tree.num_nodes == 5
+
+
 def test_config_validation():
     with pytest.raises(ValueError):
         config(prior="uniform")
