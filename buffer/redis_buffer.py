@@ -11,7 +11,8 @@ comparison is exact on doubles (equal rewards never replace).
 
 Connection errors and timeouts (including a Redis that is restarting or still loading its AOF)
 are retried with bounded exponential backoff; redis-py reconnects on the next attempt, so a
-restarted server is picked up transparently. redis-py's own retry is switched off so that this
+server restarted within the retries' backoffs is picked up transparently (the defaults wait
+about 7 s in all; a job's buffer waits `buffer.outage_s` through `retries_for`). redis-py's own retry is switched off so that this
 one bounded policy is the only one. An `offer` whose reply was lost to a connection error may have
 been applied: each call carries a fresh token, and the script that stores an entry also marks its
 token (`qsgrpo:hq-offer:<digest of the namespace>:<token>`, expiring after `OFFER_TOKEN_TTL_S`), so
@@ -70,7 +71,17 @@ def call_with_backoff(op: Callable[[int], T], retries: int, backoff_s: float, ma
             delay = min(2 * delay, max_backoff_s)
     raise AssertionError("unreachable")
 
-# An offer's token outlives every retry of it: (retries + 1) socket timeouts plus the backoffs.
+def retries_for(outage_s: float, backoff_s: float = 0.05, max_backoff_s: float = 2.0) -> int:
+    """The fewest retries whose backoffs (`call_with_backoff`'s) add up to at least `outage_s`: a
+    client that gives up no sooner than that after a server stops answering."""
+    retries, waited, delay = 0, 0.0, backoff_s
+    while waited < outage_s:
+        waited, delay, retries = waited + delay, min(2 * delay, max_backoff_s), retries + 1
+    return retries
+
+
+# An offer's token outlives every retry of it: (retries + 1) socket timeouts plus the backoffs
+# (`buffer.outage_s` is at most 600 s).
 OFFER_TOKEN_TTL_S = 3600
 
 # KEYS[1] = namespace hash, KEYS[2] = this call's token key; ARGV = sample_id, reward, threshold,

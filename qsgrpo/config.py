@@ -207,6 +207,11 @@ class BufferConfig(_Section):
     namespace: str | None = Field(None, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$",
                                   description="Buffer namespace; unset: the job name and a digest of its resolved out_dir "
                                               "(the service uses the job id).")
+    outage_s: float = Field(60.0, ge=0, le=600,
+                            description="How long the job rides out its Redis not answering (a restart, an AOF reload) "
+                                        "before the step that needs it fails: the Redis buffer's calls, and a service "
+                                        "job's registry calls while it trains (the same server). Entries survive a "
+                                        "longer outage (AOF); the job can then be resumed.")
 
 
 class RayConfig(_Section):

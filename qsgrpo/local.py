@@ -86,9 +86,10 @@ def make_buffer(job: JobConfig):
     threshold = job.hq_threshold
     namespace = buffer_namespace(job)
     if job.buffer.backend == "redis":
-        from buffer.redis_buffer import RedisBuffer
+        from buffer.redis_buffer import RedisBuffer, retries_for
 
-        return RedisBuffer.from_url(job.buffer.url, namespace=namespace, threshold=threshold)
+        return RedisBuffer.from_url(job.buffer.url, namespace=namespace, threshold=threshold,
+                                    retries=retries_for(job.buffer.outage_s))
     from buffer.memory import MemoryBuffer
 
     return MemoryBuffer(namespace=namespace, threshold=threshold)

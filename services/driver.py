@@ -21,8 +21,10 @@ the end (a failed or cancelled job's last iterations are what its dashboard is l
 SIGTERM (Ray's `stop_job`, `docker stop`) becomes SystemExit, so a stopped driver still records
 `cancelled` (if a cancel was asked for) or `failed`. The end (and a failure before the job runs: a
 stored config that no longer validates, a training entry that does not import, `ray.init`) is
-recorded through a Redis outage of up to `END_RECORD_S` (10 min). A job's Redis buffer uses the
-service's Redis: `buffer.url` is filled in from `QSGRPO_REDIS_URL` here, never taken from the body.
+recorded through a Redis outage of up to `END_RECORD_S` (10 min); the callbacks' registry calls,
+like the Redis buffer's, ride out one of up to `buffer.outage_s` (60 s by default), so a restart
+of the service's Redis does not fail a training job. A job's Redis buffer uses the service's
+Redis: `buffer.url` is filled in from `QSGRPO_REDIS_URL` here, never taken from the body.
 """
 from __future__ import annotations
 
@@ -187,17 +189,23 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
 
     recorded: list[int] = []
 
+    def riding_out(what: str, call: Callable[[], T]) -> T:
+        """A registry call while the job trains, through a Redis outage of up to `buffer.outage_s`
+        (the buffer's calls wait as long): a restart of the service's Redis no longer fails the job."""
+        return persist(what, call, budget_s=config.buffer.outage_s)
+
     def replaced(now: JobRecord) -> bool:
         """Whether the job has moved on to another submission (the service gave up on this driver and
         resumed the job): this driver then records nothing more and stops at the next iteration."""
         return submission_id is not None and now.submission_id != submission_id
 
     def on_iteration(step: int, metrics: dict[str, Any]) -> None:
-        if replaced(registry.get(job_id)):
+        if replaced(riding_out("the job", lambda: registry.get(job_id))):
             log.warning("job %s is no longer submission %s's; step %d is not recorded", job_id, submission_id, step)
             return
         # The first step this driver records drops any later ones: a resume redoes them from its checkpoint.
-        registry.record_iteration(job_id, step, metrics, drop_later=not recorded)
+        drop_later = not recorded
+        riding_out(f"step {step}", lambda: registry.record_iteration(job_id, step, metrics, drop_later=drop_later))
         recorded.append(step)
         if metrics_sink is not None:
             try:
@@ -206,12 +214,12 @@ def run_job(registry: JobRegistry, job_id: str, train: TrainFn, *, resume: bool,
                 log.exception("Ray metrics emit failed at step %d", step)
 
     def should_stop() -> bool:
-        now = registry.get(job_id)  # one read for the flag and the submission
+        now = riding_out("the job", lambda: registry.get(job_id))  # one read for the flag and the submission
         return now.cancel_requested or replaced(now)
 
     callbacks: dict[str, Callable] = {"on_iteration": on_iteration, "should_stop": should_stop}
     if takes_keyword(train, "on_resume"):
-        callbacks["on_resume"] = lambda step: registry.drop_steps_after(job_id, step)
+        callbacks["on_resume"] = lambda step: riding_out("the resume", lambda: registry.drop_steps_after(job_id, step))
     try:
         return _train_and_record(registry, job_id, train, config, resume, callbacks, where)
     finally:

@@ -296,6 +296,51 @@ def test_redis_retries_are_bounded(redis_launcher):
     assert 0.05 + 0.1 + 0.1 <= elapsed < 3.0  # three sleeps, then the error surfaces
 
 
+@pytest.mark.parametrize("outage_s", [0.0, 0.05, 0.06, 1.0, 7.15, 7.2, 60.0, 600.0])
+def test_retries_for_an_outage_are_the_fewest_whose_backoffs_last_it(outage_s):
+    from buffer.redis_buffer import retries_for
+
+    def waited(n):  # the backoffs before retries 1..n: 0.05 s doubling, at most 2 s each
+        return sum(min(0.05 * 2 ** i, 2.0) for i in range(n))
+
+    n = retries_for(outage_s)
+    assert waited(n) >= outage_s - 1e-9 and (n == 0 or waited(n - 1) < outage_s)
+    assert retries_for(7.15) == 8 and retries_for(60.0) == 35  # the old default; buffer.outage_s's
+
+
+@pytest.mark.parametrize("outage_s, rides_out", [(4.0, True), (1.0, False)])
+def test_a_jobs_redis_buffer_rides_out_an_outage_of_its_outage_s(redis_launcher, outage_s, rides_out):
+    """`buffer.outage_s` sets how long a job's buffer (`qsgrpo.local.make_buffer`) keeps trying a
+    Redis that refuses connections: the default retries gave up after about 7 s, and the rollout
+    with them, while a container's restart with an AOF reload can take longer (found by review)."""
+    import redis
+
+    from qsgrpo.config import JobConfig
+    from qsgrpo.local import make_buffer
+
+    assert JobConfig().buffer.outage_s == 60.0
+    server = redis_launcher(aof=True)
+    job = JobConfig.model_validate({"buffer": {"backend": "redis", "url": server.url, "outage_s": outage_s,
+                                               "namespace": f"outage-{uuid.uuid4().hex[:8]}"}})
+    buf = make_buffer(job)
+    assert buf.offer(entry("s", 2.5))
+    server.kill()
+    restarter = threading.Timer(2.5, server.start)
+    restarter.start()
+    t0 = time.monotonic()
+    try:
+        if rides_out:
+            assert buf.offer(entry("s", 2.7, "after")) and time.monotonic() - t0 >= 2.4
+        else:
+            with pytest.raises(redis.exceptions.ConnectionError):
+                buf.offer(entry("s", 2.7, "after"))
+            assert 1.0 <= time.monotonic() - t0 < 2.4
+    finally:
+        restarter.join()
+    assert buf.get("s").text == ("after" if rides_out else "resp")
+    buf.close()
+
+
 def test_backoff_doubles_up_to_its_cap_and_retries_only_connection_errors(monkeypatch):
     import redis
 
