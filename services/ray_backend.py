@@ -4,7 +4,8 @@ loop runs unchanged on one CPU or on a Ray cluster of GPU nodes (issue 5, items 
 
 Topology (all actors are named `<prefix>-...`, prefix = the job name unless given, so the Ray
 dashboard reads like the job; names are unique per Ray namespace, and the job driver gives every
-job its own namespace, `qsgrpo-<job id>`):
+job its own namespace, `qsgrpo-<job id>`; a run started elsewhere joins `qsgrpo-<its buffer
+namespace>`, the name and a digest of its out_dir (`ensure_ray`)):
 - `<prefix>-rollout-<i>`: a `RolloutActor`, one `actor.worker.RolloutWorker` (its own vLLM engine,
   a buffer client, the reward) built by the same factories as the local backend (qsgrpo.local).
 - `<prefix>-learner`: a `LearnerActor`, one `learner.learner.Learner` built as qsgrpo.run builds it;
@@ -214,10 +215,18 @@ def ensure_ray(job: JobConfig) -> None:
 
     Workers of a cluster started here import the project from this checkout (PYTHONPATH) and run
     single-threaded numerics (OMP_NUM_THREADS=1); on a joined cluster Ray gives each actor as many
-    OpenMP threads as the CPUs it declares, unless the environment sets them."""
+    OpenMP threads as the CPUs it declares, unless the environment sets them.
+
+    The Ray namespace is `qsgrpo-<buffer namespace>`, not the job name alone: two CLI runs of one
+    name on one cluster shared a namespace, so the second's actor names clashed with the first's
+    and its cleanup (`qsgrpo.run.release_backend`, which kills by name) killed the first run's
+    actors (found by review)."""
     if ray.is_initialized():
         return
-    ray.init(address=os.environ.get("RAY_ADDRESS", "local"), namespace=f"qsgrpo-{job.name}", log_to_driver=False,
+    from qsgrpo.local import buffer_namespace
+
+    ray.init(address=os.environ.get("RAY_ADDRESS", "local"), namespace=f"qsgrpo-{buffer_namespace(job)}",
+             log_to_driver=False,
              include_dashboard=False if "RAY_ADDRESS" not in os.environ else None,
              runtime_env={"env_vars": {"PYTHONPATH": REPO_ROOT, "OMP_NUM_THREADS": "1",
                                        "VLLM_LOGGING_LEVEL": "WARNING"}})

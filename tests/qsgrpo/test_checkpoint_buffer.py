@@ -189,6 +189,25 @@ def test_every_buffer_of_a_job_gets_the_namespace_its_starting_process_resolved(
     assert buffer_namespace(handed[-1]) == expected != buffer_namespace(job)
 
 
+def test_two_runs_of_one_name_join_ray_in_namespaces_of_their_own(tmp_path, monkeypatch):
+    """Actor names are unique per Ray namespace, and a run's cleanup kills its actors by name: two CLI
+    runs of one name on one cluster shared `qsgrpo-<name>`, and the second's failed start killed the
+    first's actors (found by review). The namespace is the run's buffer namespace (its name and a
+    digest of its out_dir); a resume from the same out_dir, however spelled, joins the same one.
+    (`ray.init` stands in: only the namespace it is given is read.)"""
+    import services.ray_backend as ray_backend
+    from qsgrpo.config import JobConfig
+
+    monkeypatch.chdir(tmp_path)
+    joined = []
+    monkeypatch.setattr(ray_backend.ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray_backend.ray, "init", lambda **kwargs: joined.append(kwargs["namespace"]))
+    for out_dir in ("runs/a", "runs/b", "./runs/a/", str(tmp_path / "runs" / "a")):
+        ray_backend.ensure_ray(JobConfig(out_dir=out_dir, ray={"backend": "ray"}))
+    first, second, *again = joined
+    assert first != second and first.startswith("qsgrpo-toy-qs-grpo-") and again == [first, first]
+
+
 def test_a_resume_without_a_checkpoint_starts_its_metrics_over(job):
     """A crash before the first checkpoint (checkpoint_every 5, iterations 1-4): the resumed run starts at
     step 0 and appends its rows again. Before, metrics.jsonl then read 1, 2, 3, 1, 2, 3, 4."""
