@@ -38,7 +38,9 @@ Contracts:
   weight load) is resubmitted; shards of live actors are not re-run. One that Ray restarted while
   idle (after a push, before the next rollout) is not seen die: every rollout call carries the
   reference to its version's weights, which an actor holding another version loads first. At most
-  `ray.max_actor_restarts` recoveries per actor over the backend's life, then `RolloutActorLost`.
+  `ray.max_actor_restarts` recoveries per actor over the backend's life, then `RolloutActorLost`;
+  so too when one is not back within `ray.placement_timeout_s` (its node gone, and no room for it
+  elsewhere: the job waited for good, found by review).
   Ray's own task retries are off (`max_task_retries=0`): a blind retry would hit a fresh engine
   still on the base weights. `actor_retries` (this call) and `actor_restarts_total` are in the
   rollout stats.
@@ -73,7 +75,7 @@ import time
 from typing import Any, Callable, Sequence
 
 import ray
-from ray.exceptions import ActorDiedError, RayActorError
+from ray.exceptions import ActorDiedError, GetTimeoutError, RayActorError
 
 from actor.groups import Group
 from buffer.base import BufferEntry, HighQualityBuffer
@@ -493,13 +495,18 @@ class RayRollouts:
         self._count_death(index, err)
         if isinstance(err, ActorDiedError):
             self._replace(index)
+        timeout_s = self.job.ray.placement_timeout_s
         while True:
-            try:
-                info = ray.get(self.actors[index].ready.options(max_task_retries=-1).remote())
+            try:  # bounded: a restart the cluster has no room for kept the job "running" for good
+                info = ray.get(self.actors[index].ready.options(max_task_retries=-1).remote(), timeout=timeout_s)
                 break
             except ActorDiedError as again:  # Ray gave up on it meanwhile, or its constructor failed
                 self._count_death(index, again)
                 self._replace(index)
+            except GetTimeoutError:
+                name = rollout_options(self.job, self.prefix, index)["name"]
+                raise RolloutActorLost(f"{name} died and was not back within ray.placement_timeout_s={timeout_s} s "
+                                       "(has the cluster room for it, or a node for its bundle?)") from err
         self.actor_ids[index] = info["actor_id"]
         if self._weights is not None:
             self.actors[index].load_weights.remote(*self._weights)
