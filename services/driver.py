@@ -17,7 +17,9 @@ late, after a cancel that could not stop it and a resume), and calls the trainin
   gets the same drop at its first recorded step).
 It then records `succeeded` (with the loop's summary), `cancelled`, or `failed` with the error,
 and (under Ray) waits 1.5 metrics export intervals so the last values reach the dashboard, whatever
-the end (a failed or cancelled job's last iterations are what its dashboard is looked at for).
+the end (a failed or cancelled job's last iterations are what its dashboard is looked at for),
+unless a force-cancel's SIGKILL comes first (Ray's `stop_job` sends it `RAY_JOB_STOP_WAIT_TIME_S`
+after the SIGTERM, 3 s by default, where the wait is 15 s: the end state is recorded before it).
 SIGTERM (Ray's `stop_job`, `docker stop`) becomes SystemExit, so a stopped driver still records
 `cancelled` (if a cancel was asked for) or `failed`. The end (and a failure before the job runs: a
 stored config that no longer validates, a training entry that does not import, `ray.init`) is
