@@ -24,7 +24,7 @@ from buffer.base import HighQualityBuffer
 from driving.schema import Sample
 from qsgrpo import jsondata
 from qsgrpo.checkpoint import latest_checkpoint, load_buffer_entries, load_checkpoint, save_checkpoint, write_atomic
-from qsgrpo.config import JobConfig
+from qsgrpo.config import ConfigRefused, JobConfig
 from qsgrpo.metrics import group_metrics
 
 log = logging.getLogger(__name__)
@@ -114,8 +114,8 @@ def to_train_group(group: Group):
     if len(versions) != 1:
         raise StaleGroupError(f"group of sample {group.sample_id} mixes pi_old versions {sorted(versions)}")
     if not all(m.token_ids for m in group.members):  # the engine had no room after the prompt (vllm_engine)
-        raise ValueError(f"sample {group.sample_id}: its prompt ({len(group.prompt_ids)} tokens) leaves no room for a "
-                         "response under engine.max_model_len; raise it or drop the sample")
+        raise ConfigRefused(f"engine.max_model_len: the prompt of sample {group.sample_id} ({len(group.prompt_ids)} "
+                            "tokens) leaves no room for a response; raise it (a resume may) or drop the sample")
     return TrainGroup(prompt_ids=list(group.prompt_ids), responses=[list(m.token_ids) for m in group.members],
                       rewards=[m.reward for m in group.members], version=versions.pop(),
                       images=tuple(group.images))

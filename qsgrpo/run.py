@@ -292,7 +292,8 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
 # ids among it), and where its processes, learner (a checkpoint holds CPU tensors whatever the
 # device) and buffer live (a `buffer.url` naming another server is logged: the entries found so far
 # are where the old one keeps them). Everything else would train differently after the resume.
-RESUMABLE_CHANGES = ("iterations", "evaluate", "buffer.url", "buffer.namespace", "ray.", "optim.device")
+RESUMABLE_CHANGES = ("iterations", "evaluate", "buffer.url", "buffer.namespace", "buffer.outage_s", "ray.",
+                     "optim.device", "engine.max_model_len")
 
 
 def without_password(url: str) -> str:
@@ -395,6 +396,11 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     # `--set iterations=N` gets the default instead, and is refused here rather than run shorter.
     if job.iterations < before.iterations:
         changed = sorted({*changed, "iterations"})
+    # Raised only, as the cure for a prompt that left no room (`loop.to_train_group`; found by review:
+    # the job failed at the same iteration on every resume, which refused the change); lowered, a
+    # prompt the run trained on might no longer fit.
+    if job.engine.max_model_len < before.engine.max_model_len:
+        changed = sorted({*changed, "engine.max_model_len"})
     now, was = without_password(job.buffer.url), without_password(before.buffer.url)
     if now != was and job.buffer.backend == "redis":
         log.warning("resuming with the buffer at %s; the run had it at %s, which keeps the entries found so far",
@@ -402,7 +408,8 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     if changed:
         raise ConfigRefused("cannot resume with a changed config: " + ", ".join(
             f"{k} was {shown_old.get(k)!r}, now {shown_new.get(k)!r}" for k in changed) + f" ({saved_config}; a resume may "
-            "raise iterations, not lower them; start a new run in another out_dir to change the rest)")
+            "raise iterations and engine.max_model_len, not lower them; start a new run in another out_dir to "
+            "change the rest)")
 
 
 def _same_paths(config: dict) -> dict:

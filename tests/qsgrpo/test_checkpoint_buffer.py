@@ -272,7 +272,8 @@ def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypa
     assert built == [10, 20]
     base["buffer.namespace"] = "toy-qs-grpo"  # what the run's config.json holds now
     # Fewer iterations than the run has (a `--resume` that forgot `--set iterations=20`) are refused too.
-    with pytest.raises(ValueError, match=r"iterations was 20, now 10 .*may raise iterations, not lower them"):
+    with pytest.raises(ValueError, match=r"iterations was 20, now 10 .*may raise iterations and "
+                                         r"engine.max_model_len, not lower them"):
         run.run_training(load_config(overrides=base), resume=True)
     assert built == [10, 20]
 
@@ -307,8 +308,29 @@ def test_a_resume_takes_every_documented_placement_change_at_once(tmp_path):
     saved.write_text(JobConfig().model_dump_json())
     placement = {"iterations": 20, "evaluate": False, "optim": {"device": "cpu"},
                  "ray": {"backend": "ray", "rollout_actors": 3},
-                 "buffer": {"url": "redis://127.0.0.1:2/0", "namespace": "other"}}
+                 "buffer": {"url": "redis://127.0.0.1:2/0", "namespace": "other", "outage_s": 5}}
     refuse_changed_resume(JobConfig.model_validate(placement), saved)  # all of these may change
+
+
+def test_a_resume_may_raise_the_engines_context_but_not_lower_it(tmp_path):
+    """A prompt that leaves no room fails the job at the same iteration on every resume
+    (`loop.to_train_group`), and the cure its message names, a longer context, was refused (found
+    by review). A resume may raise engine.max_model_len; lowered, a prompt the run trained on might
+    no longer fit."""
+    from qsgrpo.config import ConfigRefused, JobConfig
+    from qsgrpo.run import refuse_changed_resume
+
+    def job(max_model_len: int) -> JobConfig:  # a model of its own: the toy's context is 1024 positions
+        return JobConfig.model_validate({"policy": {"model_path": str(tmp_path / "model")},
+                                         "data": {"hard_split": str(tmp_path / "hard.jsonl")},
+                                         "engine": {"max_model_len": max_model_len}})
+
+    saved = tmp_path / "config.json"
+    saved.write_text(job(2048).model_dump_json())
+    refuse_changed_resume(job(4096), saved)
+    with pytest.raises(ConfigRefused, match=r"engine\.max_model_len was 2048, now 2047 .*raise iterations and "
+                                            r"engine\.max_model_len, not lower them"):
+        refuse_changed_resume(job(2047), saved)
 
 
 def test_the_saved_config_keeps_no_redis_password_and_still_resumes(tmp_path, monkeypatch):

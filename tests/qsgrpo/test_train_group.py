@@ -34,5 +34,8 @@ def test_a_member_of_another_version_is_refused_even_behind_tau_star():
 def test_an_empty_response_is_refused_naming_the_prompt_that_left_it_no_room():
     """The engine answers a prompt with no room left under engine.max_model_len with empty
     completions (actor.vllm_engine, "Room"); the learner cannot train on them, and says why."""
-    with pytest.raises(ValueError, match=r"sample s-7: its prompt \(3 tokens\) leaves no room .*max_model_len"):
+    from qsgrpo.config import ConfigRefused
+
+    with pytest.raises(ConfigRefused, match=r"engine.max_model_len: the prompt of sample s-7 \(3 tokens\) leaves "
+                                            r"no room for a response; raise it \(a resume may\)"):
         to_train_group(group(member([], 0.0, 3), member([], 0.0, 3)))
