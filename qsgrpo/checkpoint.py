@@ -111,11 +111,23 @@ def _policy_to_save(learner) -> torch.nn.Module:
 
 
 def latest_checkpoint(out_dir: str | Path) -> Path | None:
+    """The checkpoint `latest` names; None where there is none yet. ConfigRefused where `latest`
+    names one that is not whole (a save writes the step directory before the pointer, so only a
+    hand that removed or pruned it leaves that): a resume then started over from step 0, deleting
+    the run's metrics, with older complete checkpoints beside it (found by review)."""
+    from qsgrpo.config import ConfigRefused
+
     pointer = checkpoint_dir(out_dir) / "latest"
     if not pointer.exists():
         return None
     path = checkpoint_dir(out_dir) / pointer.read_text().strip()
-    return path if (path / "meta.json").exists() else None
+    if (path / "meta.json").exists():
+        return path
+    whole = sorted((d for d in checkpoint_dir(out_dir).glob("step_*") if (d / "meta.json").exists()),
+                   key=lambda d: int(d.name.removeprefix("step_")) if d.name[5:].isdigit() else -1)
+    fix = f"point it at {whole[-1].name}, the newest whole one, or " if whole else ""
+    raise ConfigRefused(f"cannot resume: {pointer} names {path.name}, which holds no meta.json (removed?): {fix}"
+                        "start the run over without resume")
 
 
 def load_checkpoint(path: Path, learner) -> dict:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Callable, Collection, Protocol, Sequence
@@ -90,8 +91,10 @@ def train(job: JobConfig, rollouts: Rollouts, learner, hard: Sequence[Sample], t
                    "tokens_generated": rollouts.generated_tokens() - tokens0,
                    "time_rollout": t1 - t0, "time_logprobs": t_logp - t1, "time_update": t2 - t_logp, "time_weight_push": t3 - t2,
                    "time_iteration": t3 - t0}
-        with metrics_path.open("a") as f:
-            f.write(jsondata.dumps(metrics) + "\n")
+        with metrics_path.open("a") as f:  # on disk before the checkpoint that may follow (found by review: a
+            f.write(jsondata.dumps(metrics) + "\n")  # power loss could keep step s and lose rows <= s)
+            f.flush()
+            os.fsync(f.fileno())
         if on_iteration is not None:
             on_iteration(step, metrics)
         if step % job.checkpoint_every == 0 or step == job.iterations:

@@ -222,9 +222,12 @@ def _select_into(cached: Path, job: JobConfig, engine, tokenizer, data_dir: Path
     pool = load_jsonl(data_dir / "train.jsonl")[: job.data.selection_samples]
     _, records = evaluate_samples(engine, tokenizer, pool, job.benchmark)
     hard = set(_hard_ids(job, records))
+    # whole or not at all, and on disk before it is named: a selection cut by a power loss, shared by
+    # every job on the policy, would leave each with no hard samples (found by review)
     tmp = cached.with_suffix(".tmp")
     write_jsonl(tmp, [s for s in pool if s.sample_id in hard])
-    tmp.replace(cached)
+    write_atomic(cached, tmp.read_text(encoding="utf-8"))
+    tmp.unlink()
 
 
 def selection_path(job: JobConfig, data_dir: Path) -> Path:
@@ -273,7 +276,8 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
     out = Path(job.out_dir)
     ids_file = out / "hard_test_ids.json"
     if not ids_file.exists() and tag == "before":  # the hard held-out set is fixed by the SFT policy's evaluation
-        ids_file.write_text(json.dumps(sorted(_hard_ids(job, records))))
+        # whole or not at all: a cut file failed the "after" evaluation of every resume (found by review)
+        write_atomic(ids_file, json.dumps(sorted(_hard_ids(job, records))))
     if ids_file.exists():
         hard = set(json.loads(ids_file.read_text()))
     else:  # `evaluate` turned on at a resume: the SFT policy was never evaluated, so its hard set is unknown
@@ -282,7 +286,7 @@ def evaluate_sets(job: JobConfig, engine, tokenizer, data_dir: Path | None, tag:
         hard = set()
     hard_records = [r for r in records if r["sample_id"] in hard]
     result = {"held_out": summary, "held_out_hard": summarize(hard_records) if hard_records else {}}
-    (out / f"eval_{tag}.json").write_text(jsondata.dumps(result, indent=2))
+    write_atomic(out / f"eval_{tag}.json", jsondata.dumps(result, indent=2))
     return result
 
 
@@ -442,7 +446,10 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         refuse_changed_resume(job, out / "config.json")
     else:
         shutil.rmtree(out / "checkpoints", ignore_errors=True)
-        for stale in ("metrics.jsonl", "summary.json", "hard_test_ids.json", HARD_TRAIN):
+        # the evaluations too: a fresh run that does not evaluate, or stops first, left the last run's
+        # beside its own metrics (found by review)
+        for stale in ("metrics.jsonl", "summary.json", "hard_test_ids.json", HARD_TRAIN, "eval_before.json",
+                      "eval_after.json"):
             (out / stale).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "config.json", saved_config_json(job))  # a cut config.json would block every resume
@@ -463,6 +470,8 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         evaluations = {}
         if evaluates(job, data_dir) and start == 0:
             evaluations["before"] = evaluate_sets(job, engine, tokenizer, data_dir, "before")
+        elif (out / "eval_before.json").exists():  # a resume's summary reports the run's, made at its start
+            evaluations["before"] = json.loads((out / "eval_before.json").read_text())
 
         callback = _with_progress(on_iteration, job, start) if progress else on_iteration
         from actor.vllm_engine import eos_token_ids
@@ -478,7 +487,7 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         summary = {**result, "job": job.name, "mode": job.mode, "hard_samples": len(hard), "resumed_from": start,
                    "buffer_size": rollouts.buffer_size(), "seconds": time.time() - started, "evaluation": evaluations,
                    "warnings": p.warnings}
-        (out / "summary.json").write_text(jsondata.dumps(summary, indent=2))
+        write_atomic(out / "summary.json", jsondata.dumps(summary, indent=2))
         return summary
     finally:
         release_backend(job, getattr(p.rollouts, "placement", None))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import shutil
 from pathlib import Path
 
 import pytest
@@ -208,6 +209,21 @@ def test_two_runs_of_one_name_join_ray_in_namespaces_of_their_own(tmp_path, monk
     assert first != second and first.startswith("qsgrpo-toy-qs-grpo-") and again == [first, first]
 
 
+def test_a_resume_whose_latest_checkpoint_is_gone_is_refused_naming_the_newest_whole_one(job):
+    """`latest` naming a step directory without its meta.json (pruned by hand) made a resume start
+    over from step 0 and delete the run's metrics, with whole checkpoints beside it (found by
+    review). It is refused, naming the newest whole one; the metrics stay."""
+    from qsgrpo.config import ConfigRefused
+
+    for step in (5, 10):
+        save_checkpoint(job.out_dir, step, make_learner(), StubTokenizer())
+    _write_rows(job.out_dir, ['{"step": 9}', '{"step": 10}'])
+    shutil.rmtree(Path(job.out_dir) / "checkpoints" / "step_10")
+    with pytest.raises(ConfigRefused, match=r"latest names step_10, which holds no meta.json .*point it at step_5"):
+        resume_step(job, make_learner())
+    assert _steps(job.out_dir) == [9, 10]
+
+
 def test_a_resume_without_a_checkpoint_starts_its_metrics_over(job):
     """A crash before the first checkpoint (checkpoint_every 5, iterations 1-4): the resumed run starts at
     step 0 and appends its rows again. Before, metrics.jsonl then read 1, 2, 3, 1, 2, 3, 4."""
@@ -248,6 +264,31 @@ def stand_in_training(monkeypatch, warnings: tuple[str, ...] = ()) -> list[int]:
     monkeypatch.setattr(run, "prepare_job", prepare)
     monkeypatch.setattr(run, "train", lambda *args, **kwargs: {"state": "succeeded"})
     return built
+
+
+def test_a_fresh_start_removes_the_last_runs_evaluations_and_a_resume_reports_its_own_before(tmp_path,
+                                                                                              monkeypatch):
+    """Found by review: a fresh run that does not evaluate (or stops first) left the previous run's
+    eval_before.json and eval_after.json beside its own metrics; and a resumed run's summary had no
+    "before" evaluation, which only the run's start makes. (Stand-ins for the policy, engine and
+    loop: what run_training does around them is under test.)"""
+    import json
+
+    import qsgrpo.run as run
+
+    stand_in_training(monkeypatch)
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("eval_before.json", "eval_after.json"):
+        (out / name).write_text('{"held_out": {"reward": 0.1}}')  # an earlier run's
+    job = load_config(overrides={"out_dir": str(out), "evaluate": False, "buffer.backend": "memory"})
+    assert run.run_training(job)["evaluation"] == {}
+    assert not (out / "eval_before.json").exists() and not (out / "eval_after.json").exists()
+    before = {"held_out": {"reward": 0.2}, "held_out_hard": {}}
+    (out / "eval_before.json").write_text(json.dumps(before))  # as this run's start would have written it
+    summary = run.run_training(job, resume=True)
+    assert summary["evaluation"] == {"before": before}
+    assert json.loads((out / "summary.json").read_text())["evaluation"] == {"before": before}
 
 
 def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypatch):
