@@ -14,7 +14,7 @@ from typing import Sequence
 from actor.groups import Group
 from actor.worker import RolloutWorker
 from driving.schema import Sample
-from qsgrpo.config import JobConfig
+from qsgrpo.config import ConfigRefused, JobConfig
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +116,7 @@ def learner_device(job: JobConfig):
         wanted_gpu = job.ray.backend == "local" or job.ray.learner_gpus > 0
         want = "cuda" if wanted_gpu and torch.cuda.is_available() else "cpu"
     if want == "cuda" and not torch.cuda.is_available():
-        raise ValueError("optim.device is 'cuda' but the learner's process sees no CUDA GPU")
+        raise ConfigRefused("optim.device is 'cuda' but the learner's process sees no CUDA GPU")
     return torch.device(want)
 
 

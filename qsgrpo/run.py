@@ -26,7 +26,8 @@ from driving.schema import Sample
 from qsgrpo import jsondata
 from qsgrpo.checkpoint import write_atomic
 from qsgrpo.config import ConfigRefused, JobConfig, check_redis_url, file_in_the_way, path_slots
-from qsgrpo.local import LocalRollouts, build_learner, engine_config, make_buffer, make_engine, with_buffer_namespace
+from qsgrpo.local import (LocalRollouts, build_learner, engine_config, learner_device, make_buffer, make_engine,
+                          with_buffer_namespace)
 from qsgrpo.loop import resume_step, train
 
 log = logging.getLogger(__name__)
@@ -43,7 +44,10 @@ def prepare_policy(job: JobConfig, progress: bool = False) -> tuple[Path, Path |
     when the job names its own model. `progress`: show the SFT bar when the toy policy has to be
     built (the first run only)."""
     if job.policy.model_path is not None:
-        return Path(job.policy.model_path), None, None
+        model_dir = Path(job.policy.model_path)
+        if not (model_dir / "config.json").is_file():  # was the loader's traceback naming no field
+            raise ConfigRefused(f"policy.model_path: {model_dir} is not a model directory (it holds no config.json)")
+        return model_dir, None, None
     from policy.build import build
 
     if (refusal := job.policy.foreign_build_refusal()) is not None:
@@ -176,7 +180,7 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None, run_d
     and selected again)."""
     recorded = run_dir / HARD_TRAIN if run_dir is not None and job.data.hard_split is None else None
     if job.data.hard_split is not None:
-        samples = load_jsonl(job.data.hard_split)
+        samples = read_hard_split(job.data.hard_split)
     elif data_dir is None:
         raise ConfigRefused("data.hard_split is required when policy.model_path is set")
     elif recorded is not None and recorded.exists():
@@ -228,6 +232,17 @@ def _select_into(cached: Path, job: JobConfig, engine, tokenizer, data_dir: Path
     write_jsonl(tmp, [s for s in pool if s.sample_id in hard])
     write_atomic(cached, tmp.read_text(encoding="utf-8"))
     tmp.unlink()
+
+
+def read_hard_split(path: str) -> list[Sample]:
+    """The job's own hard samples; ConfigRefused naming `data.hard_split` where the file cannot be read
+    or holds a line that is no sample (each was a traceback naming no field: found by review)."""
+    try:
+        return load_jsonl(path)
+    except OSError as exc:
+        raise ConfigRefused(f"data.hard_split: cannot read {path} ({exc.strerror or exc})") from None
+    except ValueError as exc:  # a line that is not JSON, or not a sample (driving.schema.SchemaError)
+        raise ConfigRefused(f"data.hard_split: {path} holds a line that is not a sample ({exc})") from None
 
 
 def selection_path(job: JobConfig, data_dir: Path) -> Path:
@@ -551,6 +566,8 @@ def prepare_job(job: JobConfig, progress: bool = False, run_dir: Path | None = N
 
     seed_everything(job.seed)
     refuse_unusable_buffer_url(job)  # again for a caller that does not come through run_training
+    if job.ray.backend == "local":  # the learner is this process's: `cuda` without a GPU fails before any work
+        learner_device(job)
     model_dir, data_dir, manifest = prepare_policy(job, progress)
     refuse_short_context(job, manifest)
     warnings = budget_warnings(job, manifest)

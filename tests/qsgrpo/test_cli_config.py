@@ -109,6 +109,44 @@ def test_a_refused_resume_is_one_error_line_not_a_traceback(tmp_path):
 
 
 @pytest.mark.parametrize("sets, expected", [
+    (["policy.model_path=models/none", "data.hard_split=h.jsonl"],
+     "config error: policy.model_path: models/none is not a model directory (it holds no config.json)"),
+    (["optim.device=cuda"], "config error: optim.device is 'cuda' but the learner's process sees no CUDA GPU"),
+])
+def test_a_train_whose_model_or_device_cannot_be_had_is_a_config_error_before_any_work(tmp_path, sets, expected):
+    """Found by review: each was a traceback naming no field, the device's only after the engine had
+    started and the hard samples were selected."""
+    import torch
+
+    if "cuda" in sets[0] and torch.cuda.is_available():
+        pytest.skip("this process sees a GPU")
+    args = [a for s in sets for a in ("--set", s)]
+    done = subprocess.run([sys.executable, "-m", "qsgrpo.cli", "train", "--set", f"out_dir={tmp_path / 'run'}", *args],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                          env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert done.returncode == 2 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert not (tmp_path / "data").exists()  # no toy build was started
+
+
+def test_a_hard_split_that_cannot_be_read_is_refused_naming_the_field(tmp_path):
+    from driving.scenes import generate_samples
+    from qsgrpo.config import ConfigRefused
+    from qsgrpo.run import read_hard_split
+
+    with pytest.raises(ConfigRefused, match=r"data.hard_split: cannot read .*missing.jsonl \(No such file"):
+        read_hard_split(str(tmp_path / "missing.jsonl"))
+    line = json.dumps(generate_samples(1, seed=0)[0].to_dict())
+    (tmp_path / "cut.jsonl").write_text(line + "\n" + line[: len(line) // 2] + "\n")  # a copy cut short
+    with pytest.raises(ConfigRefused, match=r"data.hard_split: .*cut.jsonl holds a line that is not a sample"):
+        read_hard_split(str(tmp_path / "cut.jsonl"))
+    (tmp_path / "other.jsonl").write_text('{"sample_id": "x"}\n')  # JSON, but no sample
+    with pytest.raises(ConfigRefused, match=r"holds a line that is not a sample"):
+        read_hard_split(str(tmp_path / "other.jsonl"))
+    (tmp_path / "whole.jsonl").write_text(line + "\n")
+    assert [x.sample_id for x in read_hard_split(str(tmp_path / "whole.jsonl"))] == [json.loads(line)["sample_id"]]
+
+
+@pytest.mark.parametrize("sets, expected", [
     (["iterations"], "config error: --set expects key=value, got 'iterations'"),  # was exit 1, no prefix
     (["policy.model_path=", "data.hard_split=h.jsonl"], "config error at policy.model_path: String should have at "
                                                         "least 1 character"),  # was unset: the toy policy
