@@ -177,10 +177,13 @@ def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None, run_d
     With `run_dir` (a run's out_dir, which a fresh start empties of it), a selection is also kept
     there as `HARD_TRAIN`, and a resume trains on that copy: the same samples whatever became of the
     shared cache since (removed, or made under an older file name, which a resume then did not find
-    and selected again)."""
-    recorded = run_dir / HARD_TRAIN if run_dir is not None and job.data.hard_split is None else None
+    and selected again). A job's own split is kept there too, and a resume refuses a split that is
+    no longer that copy (`keep_or_check_copy`)."""
+    recorded = run_dir / HARD_TRAIN if run_dir is not None else None
     if job.data.hard_split is not None:
         samples = read_hard_split(job.data.hard_split)
+        if recorded is not None:
+            keep_or_check_copy(job.data.hard_split, recorded)
     elif data_dir is None:
         raise ConfigRefused("data.hard_split is required when policy.model_path is set")
     elif recorded is not None and recorded.exists():
@@ -232,6 +235,19 @@ def _select_into(cached: Path, job: JobConfig, engine, tokenizer, data_dir: Path
     write_jsonl(tmp, [s for s in pool if s.sample_id in hard])
     write_atomic(cached, tmp.read_text(encoding="utf-8"))
     tmp.unlink()
+
+
+def keep_or_check_copy(hard_split: str, copy: Path) -> None:
+    """The run keeps a copy of its own `data.hard_split` (`HARD_TRAIN`, written at its start), and a
+    resume refuses a split that is no longer that copy: the config check compares the path only, so
+    an edited or regenerated file changed every later mini-batch under the resumed run without a
+    word (found by review). A run from before the copy gets one at its resume."""
+    text = Path(hard_split).read_text(encoding="utf-8")
+    if not copy.exists():
+        write_atomic(copy, text)
+    elif copy.read_text(encoding="utf-8") != text:
+        raise ConfigRefused(f"data.hard_split: {hard_split} is not the file this run started from (its copy is "
+                            f"{copy}); restore it, or start a new run in another out_dir to train on the new one")
 
 
 def read_hard_split(path: str) -> list[Sample]:

@@ -146,6 +146,28 @@ def test_a_hard_split_that_cannot_be_read_is_refused_naming_the_field(tmp_path):
     assert [x.sample_id for x in read_hard_split(str(tmp_path / "whole.jsonl"))] == [json.loads(line)["sample_id"]]
 
 
+def test_a_resume_refuses_an_own_hard_split_that_is_not_the_one_the_run_started_from(tmp_path):
+    """The resume check compares data.hard_split's path only: an edited or regenerated file changed
+    every later mini-batch under the resumed run without a word (found by review). The run keeps a
+    copy at its start, and a resume refuses another file under the same path."""
+    from driving.scenes import generate_samples
+    from qsgrpo.config import ConfigRefused, JobConfig
+    from qsgrpo.run import HARD_TRAIN, hard_samples
+
+    split, run = tmp_path / "hard.jsonl", tmp_path / "run"
+    run.mkdir()
+    samples = generate_samples(3, seed=0)
+    split.write_text("".join(json.dumps(x.to_dict()) + "\n" for x in samples))
+    job = JobConfig.model_validate({"policy": {"model_path": str(tmp_path / "model")},
+                                    "data": {"hard_split": str(split)}})
+    assert [x.sample_id for x in hard_samples(job, None, None, None, run)] == [x.sample_id for x in samples]
+    assert (run / HARD_TRAIN).read_text() == split.read_text()  # the run's copy
+    assert len(hard_samples(job, None, None, None, run)) == 3  # a resume on the same file
+    split.write_text("".join(json.dumps(x.to_dict()) + "\n" for x in samples[:2]))  # regenerated meanwhile
+    with pytest.raises(ConfigRefused, match=r"data.hard_split: .*hard.jsonl is not the file this run started from"):
+        hard_samples(job, None, None, None, run)
+
+
 @pytest.mark.parametrize("sets, expected", [
     (["iterations"], "config error: --set expects key=value, got 'iterations'"),  # was exit 1, no prefix
     (["policy.model_path=", "data.hard_split=h.jsonl"], "config error at policy.model_path: String should have at "

@@ -58,7 +58,8 @@ def test_a_run_keeps_its_selection_and_its_resume_trains_on_that_copy(tmp_path):
     """The shared selection cache is keyed by the rule and the engine settings (selection_path); a
     resume whose cache file is gone (removed, or made under an older file name, 168cbe3) selected
     again. A run now keeps the samples it selected in its out_dir (HARD_TRAIN) and a resume reads them
-    there: without an engine, whatever the cache holds now. A job on its own split keeps no copy."""
+    there: without an engine, whatever the cache holds now. A job on its own split keeps a copy too,
+    which its resume checks the split against (test_cli_config.py)."""
     from driving.datasets import write_jsonl
     from driving.scenes import generate_samples
     from qsgrpo.run import HARD_TRAIN
@@ -84,7 +85,7 @@ def test_a_run_keeps_its_selection_and_its_resume_trains_on_that_copy(tmp_path):
     other_run = tmp_path / "other"
     other_run.mkdir()
     assert len(hard_samples(job(**{"data.hard_split": str(own)}), None, None, None, other_run)) == 2
-    assert not (other_run / HARD_TRAIN).exists()
+    assert (other_run / HARD_TRAIN).read_bytes() == own.read_bytes()
 
 
 def test_a_fresh_start_drops_the_previous_runs_selection(tmp_path, monkeypatch):
