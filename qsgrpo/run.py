@@ -522,6 +522,8 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         return summary
     finally:
         release_backend(job, getattr(p.rollouts, "placement", None))
+        if p.engine is not None:  # its KV cache too: a second job in this process (found by review: never closed)
+            p.engine.close()
 
 
 def release_backend(job: JobConfig, placement=None, timeout_s: float = 30.0) -> None:

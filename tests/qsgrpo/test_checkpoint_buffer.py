@@ -3,6 +3,7 @@
 tests/e2e/test_train_loop.py::test_a_resumed_memory_buffer_job_redoes_the_uninterrupted_run."""
 from __future__ import annotations
 
+import dataclasses
 import errno
 import logging
 import shutil
@@ -289,6 +290,35 @@ def test_a_fresh_start_removes_the_last_runs_evaluations_and_a_resume_reports_it
     summary = run.run_training(job, resume=True)
     assert summary["evaluation"] == {"before": before}
     assert json.loads((out / "summary.json").read_text())["evaluation"] == {"before": before}
+
+
+@pytest.mark.parametrize("ending", ["returns", "raises"])
+def test_a_run_closes_its_engine_however_it_ends(tmp_path, monkeypatch, ending):
+    """Found by review: run_training never closed the engine it made, so a second job in the same
+    process (a test, a notebook) ran beside the first's KV cache. (Stand-ins for the policy and the
+    loop; the engine is a stand-in that records its close.)"""
+    import qsgrpo.run as run
+
+    stand_in_training(monkeypatch)
+    closed = []
+
+    class Engine:
+        def close(self):
+            closed.append(True)
+
+    prepare = run.prepare_job
+    monkeypatch.setattr(run, "prepare_job", lambda *a, **k: dataclasses.replace(prepare(*a, **k), engine=Engine()))
+    if ending == "raises":
+        def fails(*args, **kwargs):
+            raise RuntimeError("the loop failed")
+        monkeypatch.setattr(run, "train", fails)
+    job = load_config(overrides={"out_dir": str(tmp_path / "run"), "evaluate": False, "buffer.backend": "memory"})
+    if ending == "raises":
+        with pytest.raises(RuntimeError, match="the loop failed"):
+            run.run_training(job)
+    else:
+        run.run_training(job)
+    assert closed == [True]
 
 
 def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypatch):
