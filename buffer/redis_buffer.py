@@ -74,6 +74,8 @@ def call_with_backoff(op: Callable[[int], T], retries: int, backoff_s: float, ma
 def retries_for(outage_s: float, backoff_s: float = 0.05, max_backoff_s: float = 2.0) -> int:
     """The fewest retries whose backoffs (`call_with_backoff`'s) add up to at least `outage_s`: a
     client that gives up no sooner than that after a server stops answering."""
+    if outage_s > 0 and not 0 < backoff_s <= max_backoff_s:
+        raise ValueError("need 0 < backoff_s <= max_backoff_s to last an outage")
     retries, waited, delay = 0, 0.0, backoff_s
     while waited < outage_s:
         waited, delay, retries = waited + delay, min(2 * delay, max_backoff_s), retries + 1

@@ -232,6 +232,9 @@ class RayConfig(_Section):
     placement_timeout_s: int = Field(
         300, ge=1, le=86_400, description="Whole seconds (Ray's unit) the job waits for the cluster to place all its "
                                           "actors before it fails, naming what it asked for and what the cluster has.")
+    recovery_timeout_s: int = Field(
+        1800, ge=1, le=86_400, description="Seconds a dead rollout actor may take to come back (placed again, its "
+                                           "engine started and ready) before the job fails naming it.")
 
 
 class EngineSettings(_Section):

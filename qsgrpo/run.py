@@ -434,7 +434,10 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     # Raised only, as the cure for a prompt that left no room (`loop.to_train_group`; found by review:
     # the job failed at the same iteration on every resume, which refused the change); lowered, a
     # prompt the run trained on might no longer fit.
-    if job.engine.max_model_len < before.engine.max_model_len:
+    # A toy policy's prompts always fit (`refuse_short_context`), and its evaluations, which a longer
+    # context changes, compare before with after: there it is refused.
+    if job.engine.max_model_len < before.engine.max_model_len or (
+            job.engine.max_model_len != before.engine.max_model_len and job.policy.model_path is None):
         changed = sorted({*changed, "engine.max_model_len"})
     now, was = without_password(job.buffer.url), without_password(before.buffer.url)
     if now != was and job.buffer.backend == "redis":
@@ -443,8 +446,8 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     if changed:
         raise ConfigRefused("cannot resume with a changed config: " + ", ".join(
             f"{k} was {shown_old.get(k)!r}, now {shown_new.get(k)!r}" for k in changed) + f" ({saved_config}; a resume may "
-            "raise iterations and engine.max_model_len, not lower them; start a new run in another out_dir to "
-            "change the rest)")
+            "raise iterations (and, on its own policy.model_path, engine.max_model_len), not lower them; start a new "
+            "run in another out_dir to change the rest)")
 
 
 def _same_paths(config: dict) -> dict:
@@ -600,17 +603,22 @@ def prepare_job(job: JobConfig, progress: bool = False, run_dir: Path | None = N
     needs_engine = driver_needs_engine(job, data_dir, run_dir)
     # Only a selection from the toy split needs the engine before the hard samples are known.
     engine = make_engine(job, str(model_dir)) if needs_engine and job.data.hard_split is None else None
-    hard = hard_samples(job, engine, tokenizer, data_dir, run_dir)
-    if (warning := small_hard_set_warning(job, len(hard))) is not None:
-        log.warning("job %s: %s", job.name, warning)
-        warnings.append(warning)
-    if processor is not None:
-        for warning in refuse_unreadable_frames(hard, engine_config(job).max_images_per_prompt):
+    try:  # a start that fails after the engine closes it (run_training closes it once the run ends)
+        hard = hard_samples(job, engine, tokenizer, data_dir, run_dir)
+        if (warning := small_hard_set_warning(job, len(hard))) is not None:
             log.warning("job %s: %s", job.name, warning)
             warnings.append(warning)
-    if needs_engine and engine is None:
-        engine = make_engine(job, str(model_dir))
-    rollouts, learner = build_backend(job, model_dir, engine, tokenizer, processor)
+        if processor is not None:
+            for warning in refuse_unreadable_frames(hard, engine_config(job).max_images_per_prompt):
+                log.warning("job %s: %s", job.name, warning)
+                warnings.append(warning)
+        if needs_engine and engine is None:
+            engine = make_engine(job, str(model_dir))
+        rollouts, learner = build_backend(job, model_dir, engine, tokenizer, processor)
+    except BaseException:
+        if engine is not None:
+            engine.close()
+        raise
     return JobPieces(model_dir, data_dir, tokenizer, engine, hard, rollouts, learner, warnings, processor)
 
 

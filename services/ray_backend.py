@@ -39,8 +39,8 @@ Contracts:
   idle (after a push, before the next rollout) is not seen die: every rollout call carries the
   reference to its version's weights, which an actor holding another version loads first. At most
   `ray.max_actor_restarts` recoveries per actor over the backend's life, then `RolloutActorLost`;
-  so too when one is not back within `ray.placement_timeout_s` (its node gone, and no room for it
-  elsewhere: the job waited for good, found by review).
+  so too when one is not back within `ray.recovery_timeout_s` (placed again and its engine started;
+  its node gone and no room for it elsewhere, the job waited for good: found by review).
   Ray's own task retries are off (`max_task_retries=0`): a blind retry would hit a fresh engine
   still on the base weights. `actor_retries` (this call) and `actor_restarts_total` are in the
   rollout stats.
@@ -495,7 +495,7 @@ class RayRollouts:
         self._count_death(index, err)
         if isinstance(err, ActorDiedError):
             self._replace(index)
-        timeout_s = self.job.ray.placement_timeout_s
+        timeout_s = self.job.ray.recovery_timeout_s
         while True:
             try:  # bounded: a restart the cluster has no room for kept the job "running" for good
                 info = ray.get(self.actors[index].ready.options(max_task_retries=-1).remote(), timeout=timeout_s)
@@ -505,7 +505,7 @@ class RayRollouts:
                 self._replace(index)
             except GetTimeoutError:
                 name = rollout_options(self.job, self.prefix, index)["name"]
-                raise RolloutActorLost(f"{name} died and was not back within ray.placement_timeout_s={timeout_s} s "
+                raise RolloutActorLost(f"{name} died and was not back within ray.recovery_timeout_s={timeout_s} s "
                                        "(has the cluster room for it, or a node for its bundle?)") from err
         self.actor_ids[index] = info["actor_id"]
         if self._weights is not None:

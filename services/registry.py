@@ -72,11 +72,12 @@ TERMINAL_STATES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"}
 MAX_ERROR_CHARS = 8000
 T = TypeVar("T")
 
-# KEYS[1] = job hash; ARGV = op id, n, n allowed states (JSON), then field/value pairs.
-# Returns 1 if applied (or already applied by this op id), 0 on a state mismatch, -1 if missing.
+# KEYS[1] = job hash; ARGV = op id ("" for a write that marks none), n, n allowed states (JSON),
+# then field/value pairs. Returns 1 if applied (or already applied by this op id), 0 on a state
+# mismatch, -1 if missing.
 _TRANSITION_LUA = """
 if redis.call('EXISTS', KEYS[1]) == 0 then return -1 end
-if redis.call('HGET', KEYS[1], '_op') == ARGV[1] then return 1 end
+if ARGV[1] ~= '' and redis.call('HGET', KEYS[1], '_op') == ARGV[1] then return 1 end
 local state = redis.call('HGET', KEYS[1], 'state')
 local n = tonumber(ARGV[2])
 local allowed = false
@@ -89,7 +90,7 @@ local w = tonumber(ARGV[3 + n])
 for i = first, first + 2 * w - 1, 2 do
   if redis.call('HGET', KEYS[1], ARGV[i]) ~= ARGV[i + 1] then return 0 end
 end
-redis.call('HSET', KEYS[1], '_op', ARGV[1])
+if ARGV[1] ~= '' then redis.call('HSET', KEYS[1], '_op', ARGV[1]) end
 for i = first + 2 * w, #ARGV, 2 do
   redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1])
 end
@@ -514,12 +515,12 @@ class JobRegistry:
         `from_states` and each field named in `where` holds its value; False otherwise. `op` names the
         write (a fresh id if not given): the same `op` again, after a reply lost with the write
         applied, is True, not a conflict with its own write; a caller that retries a transition
-        itself passes one `op` to every try."""
+        itself passes one `op` to every try. `op=""` marks nothing (and the job keeps its last mark)."""
         allowed = [json.dumps(s) for s in from_states]
         conditions = _encode(where or {})
         state = {} if to_state is None else {"state": to_state}
         changes = _encode({**state, "updated_at": time.time(), **fields})
-        args = [op or uuid.uuid4().hex, len(allowed), *allowed, len(conditions)]
+        args = [uuid.uuid4().hex if op is None else op, len(allowed), *allowed, len(conditions)]
         for name, value in [*conditions.items(), *changes.items()]:
             args += [name, value]
         result = self._call(lambda: self._transition_script(keys=[self._job_key(job_id)], args=args))
@@ -628,7 +629,10 @@ class JobRegistry:
         write raised it on a job whose driver had ended since the caller read it: a finished job
         kept a flag that only an active one may hold, and the cancel answered 200, not 409; found by
         review.)"""
-        return self.transition(job_id, ACTIVE_STATES, None, cancel_requested=True)
+        # It marks no op: the job's last transition keeps its mark, by which a retry of it (its reply
+        # lost, a driver's start, say) knows its own write (found by review: the flag's mark made that
+        # retry a conflict, and the driver exited as if another had started).
+        return self.transition(job_id, ACTIVE_STATES, None, op="", cancel_requested=True)
 
     def cancel_requested(self, job_id: str) -> bool:
         raw = self._call(lambda: self._client.hget(self._job_key(job_id), "cancel_requested"))

@@ -306,6 +306,8 @@ def test_retries_for_an_outage_are_the_fewest_whose_backoffs_last_it(outage_s):
     n = retries_for(outage_s)
     assert waited(n) >= outage_s - 1e-9 and (n == 0 or waited(n - 1) < outage_s)
     assert retries_for(7.15) == 8 and retries_for(60.0) == 35  # the old default; buffer.outage_s's
+    with pytest.raises(ValueError, match="backoff_s"):  # a backoff of 0 never adds up (it looped for good)
+        retries_for(1.0, backoff_s=0.0)
 
 
 @pytest.mark.parametrize("outage_s, rides_out", [(4.0, True), (1.0, False)])

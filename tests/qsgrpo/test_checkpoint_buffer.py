@@ -321,6 +321,36 @@ def test_a_run_closes_its_engine_however_it_ends(tmp_path, monkeypatch, ending):
     assert closed == [True]
 
 
+def test_a_start_that_fails_after_its_engine_closes_it(tmp_path, monkeypatch):
+    """prepare_job starts the engine for a toy selection before steps that can still refuse the job
+    (no hard samples, repeated ids, the backend); such a refusal left the engine open (found by
+    review). Stand-ins for the policy, the tokenizer and the engine (what prepare_job does around
+    them is under test)."""
+    import qsgrpo.run as run
+    from qsgrpo.config import ConfigRefused
+
+    closed = []
+
+    class Engine:
+        def close(self):
+            closed.append(True)
+
+    monkeypatch.setattr(run, "prepare_policy", lambda job, progress: (tmp_path / "model", tmp_path / "data", None))
+    monkeypatch.setattr("policy.tokenizer.load_tokenizer", lambda model_dir: object())
+    monkeypatch.setattr("learner.model.vlm_processor", lambda model_dir: None)
+    monkeypatch.setattr("actor.worker.close_step_id", lambda tokenizer, mode: 2)
+    monkeypatch.setattr(run, "driver_needs_engine", lambda *args: True)
+    monkeypatch.setattr(run, "make_engine", lambda job, model_dir: Engine())
+
+    def no_hard_samples(*args):
+        raise ConfigRefused("no hard samples to train on")
+
+    monkeypatch.setattr(run, "hard_samples", no_hard_samples)
+    with pytest.raises(ConfigRefused, match="no hard samples"):
+        run.prepare_job(load_config(overrides={"out_dir": str(tmp_path / "run")}))
+    assert closed == [True]
+
+
 def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypatch):
     """The checkpoint brings back the optimiser's lr, weight decay and schedule from the first run's
     config while every other setting would come from the new one, and config.json would then be
@@ -343,8 +373,8 @@ def test_a_resume_refuses_a_changed_config_but_may_run_longer(tmp_path, monkeypa
     assert built == [10, 20]
     base["buffer.namespace"] = "toy-qs-grpo"  # what the run's config.json holds now
     # Fewer iterations than the run has (a `--resume` that forgot `--set iterations=20`) are refused too.
-    with pytest.raises(ValueError, match=r"iterations was 20, now 10 .*may raise iterations and "
-                                         r"engine.max_model_len, not lower them"):
+    with pytest.raises(ValueError, match=r"iterations was 20, now 10 .*may raise iterations \(and, on its own "
+                                         r"policy.model_path, engine.max_model_len\), not lower them"):
         run.run_training(load_config(overrides=base), resume=True)
     assert built == [10, 20]
 
@@ -386,8 +416,9 @@ def test_a_resume_takes_every_documented_placement_change_at_once(tmp_path):
 def test_a_resume_may_raise_the_engines_context_but_not_lower_it(tmp_path):
     """A prompt that leaves no room fails the job at the same iteration on every resume
     (`loop.to_train_group`), and the cure its message names, a longer context, was refused (found
-    by review). A resume may raise engine.max_model_len; lowered, a prompt the run trained on might
-    no longer fit."""
+    by review). A resume on its own model may raise engine.max_model_len; lowered, a prompt the run
+    trained on might no longer fit. A toy policy's prompts always fit, and its evaluations, which a
+    longer context changes, compare the run's before and after: refused there."""
     from qsgrpo.config import ConfigRefused, JobConfig
     from qsgrpo.run import refuse_changed_resume
 
@@ -399,9 +430,11 @@ def test_a_resume_may_raise_the_engines_context_but_not_lower_it(tmp_path):
     saved = tmp_path / "config.json"
     saved.write_text(job(2048).model_dump_json())
     refuse_changed_resume(job(4096), saved)
-    with pytest.raises(ConfigRefused, match=r"engine\.max_model_len was 2048, now 2047 .*raise iterations and "
-                                            r"engine\.max_model_len, not lower them"):
+    with pytest.raises(ConfigRefused, match=r"engine\.max_model_len was 2048, now 2047 "):
         refuse_changed_resume(job(2047), saved)
+    saved.write_text(JobConfig.model_validate({"engine": {"max_model_len": 512}}).model_dump_json())
+    with pytest.raises(ConfigRefused, match=r"engine\.max_model_len was 512, now 1024 "):  # a toy policy's
+        refuse_changed_resume(JobConfig(), saved)
 
 
 def test_the_saved_config_keeps_no_redis_password_and_still_resumes(tmp_path, monkeypatch):

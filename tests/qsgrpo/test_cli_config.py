@@ -111,7 +111,8 @@ def test_a_refused_resume_is_one_error_line_not_a_traceback(tmp_path):
 @pytest.mark.parametrize("sets, expected", [
     (["policy.model_path=models/none", "data.hard_split=h.jsonl"],
      "config error: policy.model_path: models/none is not a model directory (it holds no config.json)"),
-    (["optim.device=cuda"], "config error: optim.device is 'cuda' but the learner's process sees no CUDA GPU"),
+    (["optim.device=cuda", "policy.preset=tiny"],
+     "config error: optim.device is 'cuda' but the learner's process sees no CUDA GPU"),
 ])
 def test_a_train_whose_model_or_device_cannot_be_had_is_a_config_error_before_any_work(tmp_path, sets, expected):
     """Found by review: each was a traceback naming no field, the device's only after the engine had
@@ -125,7 +126,7 @@ def test_a_train_whose_model_or_device_cannot_be_had_is_a_config_error_before_an
                           cwd=tmp_path, capture_output=True, text=True, timeout=300,
                           env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert done.returncode == 2 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr[-2000:]
-    assert not (tmp_path / "data").exists()  # no toy build was started
+    assert not (tmp_path / ".cache").exists()  # no toy build was started (JobConfig's policy.cache_dir)
 
 
 def test_a_hard_split_that_cannot_be_read_is_refused_naming_the_field(tmp_path):

@@ -312,33 +312,52 @@ def test_an_earlier_attempts_driver_starting_late_leaves_the_resumed_job_to_its_
 
 @pytest.mark.parametrize("outage_s, ending", [(10.0, "succeeded"), (0.0, "failed")])
 def test_a_training_driver_rides_out_a_redis_outage_of_its_jobs_outage_s(redis_launcher, outage_s, ending):
-    """The callbacks' registry calls (the step's record, the cancel check) wait through a Redis outage
-    of up to `buffer.outage_s`, as the buffer's calls do; before, the registry's own few retries gave
-    up and a restart of the service's Redis failed the job. Beyond that budget the job still fails,
-    recorded once Redis is back (`persist` of the end)."""
+    """The callbacks' registry calls (the step's read and its record, the cancel check) wait through
+    a Redis outage of up to `buffer.outage_s`, as the buffer's calls do; before, the registry's own
+    few retries gave up and a restart of the service's Redis failed the job. Each call below meets
+    an outage of its own (the server killed, back 1.5 s later). Beyond the budget the job still
+    fails, recorded once Redis is back (`persist` of the end)."""
     from services import driver
 
     server = redis_launcher(aof=True)
     registry = JobRegistry.from_url(server.url, prefix=f"ride-{uuid.uuid4().hex[:8]}", retries=1)
     config = JobConfig(name="ride", iterations=3, buffer={"outage_s": outage_s})
     job = registry.create(config.model_dump(mode="json"), "ride", 3)
-    restarter = threading.Timer(1.5, server.start)
+    restarts: list[threading.Timer] = []
+
+    def outage():
+        for earlier in restarts:
+            earlier.join()
+        server.kill()
+        restarts.append(threading.Timer(1.5, server.start))
+        restarts[-1].start()
+
+    record = registry.record_iteration
+
+    def record_after_an_outage(job_id, step, metrics, **kwargs):
+        if step == 3 and len(restarts) == 2:  # its first try only: the driver tries again
+            outage()
+        return record(job_id, step, metrics, **kwargs)
+
+    registry.record_iteration = record_after_an_outage
 
     def train(config, *, resume, on_iteration, should_stop):
         on_iteration(1, {"reward": 0.5})
-        server.kill()
-        restarter.start()
-        on_iteration(2, {"reward": 0.7})  # Redis refuses connections for 1.5 s
-        assert not should_stop()
-        return {"state": "succeeded", "summary": {"steps": 2}}
+        outage()
+        on_iteration(2, {"reward": 0.7})  # its read of the job meets the outage
+        outage()
+        assert not should_stop()  # its read too
+        on_iteration(3, {"reward": 0.9})  # its record
+        return {"state": "succeeded", "summary": {"steps": 3}}
 
     try:
         code = driver.run_job(registry, job.id, train, resume=False, redis_url=server.url)
     finally:
-        restarter.join()
+        for restart in restarts:
+            restart.join()
     now = registry.get(job.id)
     assert (code, now.state) == ((0, "succeeded") if ending == "succeeded" else (1, "failed"))
-    assert [m["step"] for m in registry.metrics(job.id)] == ([1, 2] if ending == "succeeded" else [1])
+    assert [m["step"] for m in registry.metrics(job.id)] == ([1, 2, 3] if ending == "succeeded" else [1])
     if ending == "failed":
         assert "ConnectionError" in now.error
     registry.close()

@@ -284,6 +284,19 @@ def test_a_cursor_listing_pages_through_every_job_once_while_jobs_come_and_go(re
     assert [r.id for r in page] + rest == [i for i in expected if i != gone] and newer.id not in rest
 
 
+def test_a_cancel_flag_leaves_the_last_transitions_mark_so_its_retry_knows_its_own_write(registry):
+    """A driver's start (queued -> running) whose reply is lost is retried with its op; a cancel that
+    landed in between marked the job with its own op, and the retry then read as a conflict: the
+    driver exited as if another had started (found by review)."""
+    job = _job(registry)
+    assert registry.transition(job.id, ["queued"], "running", op="start-1")
+    assert registry.request_cancel(job.id)
+    assert registry.transition(job.id, ["queued"], "running", op="start-1")  # the retry: its own write
+    assert not registry.transition(job.id, ["queued"], "running", op="start-2")  # another op: a conflict
+    now = registry.get(job.id)
+    assert (now.state, now.cancel_requested) == ("running", True)
+
+
 def test_cancel_flag(registry):
     job = _job(registry)
     assert registry.cancel_requested(job.id) is False

@@ -325,10 +325,10 @@ def test_dead_actors_are_restarted_and_their_shards_retried_and_drawn_the_same(r
     assert len({m[1] for g in draws[0] for m in g[4]}) > 1  # the texts differ: sampled, not greedy
 
 
-def test_an_actor_that_does_not_come_back_within_the_placement_timeout_fails_the_rollout(local_ray, job):
+def test_an_actor_that_does_not_come_back_within_the_recovery_timeout_fails_the_rollout(local_ray, job):
     """`_recover` waited for the dead actor's `ready` without a limit: a restart the cluster had no
     room for (its node gone) kept the job running for good, where a cancel between iterations never
-    came. It waits `ray.placement_timeout_s` now, then fails the job naming the actor (found by
+    came. It waits `ray.recovery_timeout_s` now, then fails the job naming the actor (found by
     review). A real actor whose `ready` does not answer in time stands in for the pending restart."""
     from ray.exceptions import RayActorError
 
@@ -340,13 +340,13 @@ def test_an_actor_that_does_not_come_back_within_the_placement_timeout_fails_the
             time.sleep(20)
 
     pool = RayRollouts.__new__(RayRollouts)
-    pool.job = job.model_copy(update={"ray": job.ray.model_copy(update={"placement_timeout_s": 1})})
+    pool.job = job.model_copy(update={"ray": job.ray.model_copy(update={"recovery_timeout_s": 1})})
     pool.prefix, pool._recoveries, pool._weights = "stuck", [0], None
     pool.actors, pool.actor_ids = [Pending.remote()], ["x"]
     started = time.monotonic()
     try:
         with pytest.raises(RolloutActorLost, match=r"stuck-rollout-0 died and was not back within "
-                                                   r"ray.placement_timeout_s=1 s"):
+                                                   r"ray.recovery_timeout_s=1 s"):
             pool._recover(0, RayActorError())
         assert time.monotonic() - started < 15
     finally:
