@@ -8,6 +8,7 @@ the held-out split and its hard subset. Everything it writes lives in `config.ou
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -165,6 +166,33 @@ def refuse_short_context(job: JobConfig, manifest: dict | None) -> None:
 
 
 HARD_TRAIN = "hard_train.jsonl"  # a run's selected hard samples, in its out_dir (`hard_samples`)
+POLICY_DIGEST = "policy.sha256"  # the digest of the SFT policy a run started from, in its out_dir
+
+
+def policy_digest(model_dir: Path) -> str:
+    """sha256 over every file of the SFT policy's directory (relative name and bytes, in name order)."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in model_dir.rglob("*") if p.is_file()):
+        digest.update(path.relative_to(model_dir).as_posix().encode() + b"\0")
+        with open(path, "rb") as handle:
+            while chunk := handle.read(1 << 20):
+                digest.update(chunk)
+    return digest.hexdigest()
+
+
+def keep_or_check_policy(model_dir: Path, run_dir: Path, field: str) -> None:
+    """A run keeps the digest of the SFT policy it starts from (`POLICY_DIGEST`), and a resume refuses
+    another: the checkpoint holds the trained policy, but the KL reference is read again from the SFT
+    directory, so a toy cache rebuilt meanwhile (on another CPU it builds another policy) or another
+    model under `policy.model_path` changed the reference under the resumed run without a word (found
+    by review). A run from before the digest gets one at its resume."""
+    now, kept = policy_digest(model_dir), run_dir / POLICY_DIGEST
+    if not kept.exists():
+        write_atomic(kept, now + "\n")
+    elif kept.read_text().strip() != now:
+        raise ConfigRefused(f"{field}: the SFT policy at {model_dir} is not the one this run started from (its files "
+                            "changed since; the KL reference is read from it again): restore it, or start a new run "
+                            "in another out_dir")
 
 
 def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None, run_dir: Path | None = None) -> list[Sample]:
@@ -482,8 +510,8 @@ def run_training(job: JobConfig, *, resume: bool = False, on_iteration: Callable
         shutil.rmtree(out / "checkpoints", ignore_errors=True)
         # the evaluations too: a fresh run that does not evaluate, or stops first, left the last run's
         # beside its own metrics (found by review)
-        for stale in ("metrics.jsonl", "summary.json", "hard_test_ids.json", HARD_TRAIN, "eval_before.json",
-                      "eval_after.json"):
+        for stale in ("metrics.jsonl", "summary.json", "hard_test_ids.json", HARD_TRAIN, POLICY_DIGEST,
+                      "eval_before.json", "eval_after.json"):
             (out / stale).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "config.json", saved_config_json(job))  # a cut config.json would block every resume
@@ -590,6 +618,8 @@ def prepare_job(job: JobConfig, progress: bool = False, run_dir: Path | None = N
     if job.ray.backend == "local":  # the learner is this process's: `cuda` without a GPU fails before any work
         learner_device(job)
     model_dir, data_dir, manifest = prepare_policy(job, progress)
+    if run_dir is not None:
+        keep_or_check_policy(model_dir, run_dir, "policy.model_path" if job.policy.model_path else "policy.cache_dir")
     refuse_short_context(job, manifest)
     warnings = budget_warnings(job, manifest)
     if job.evaluate and data_dir is None:

@@ -207,6 +207,10 @@ def test_a_resumed_memory_buffer_job_redoes_the_uninterrupted_run(tmp_path, toy_
     assert len(saved) == expected[0]["buffer_size"] and all(e["reward"] >= job.hq_threshold for e in saved)
 
     (run / "checkpoints" / "latest").write_text("step_1")  # as if the job had died during iteration 2
+    from qsgrpo.run import POLICY_DIGEST, policy_digest
+
+    kept = (run / POLICY_DIGEST).read_text().strip()  # the SFT policy the run started from, which its resume checks
+    assert kept == policy_digest(Path(job.policy.cache_dir) / job.policy.preset / "model")
     summary = run_training(job, resume=True)
     assert summary["resumed_from"] == 1 and summary["step"] == 2
     same = ("buffer_hits", "searches", "buffer_size", "buffer_writes", "responses", "reward_mean", "loss")

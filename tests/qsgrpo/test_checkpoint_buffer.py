@@ -321,6 +321,36 @@ def test_a_run_closes_its_engine_however_it_ends(tmp_path, monkeypatch, ending):
     assert closed == [True]
 
 
+def test_a_resume_refuses_an_sft_policy_that_is_not_the_one_the_run_started_from(tmp_path, monkeypatch):
+    """The checkpoint holds the trained policy, but the KL reference is read from the SFT directory
+    again at a resume: a toy cache rebuilt meanwhile (another CPU builds another policy) or another
+    model under policy.model_path changed it silently (found by review). The run keeps the policy's
+    digest at its start, and a resume refuses another; a fresh start takes the new one."""
+    import qsgrpo.run as run
+    from qsgrpo.config import ConfigRefused
+
+    model, out = tmp_path / "model", tmp_path / "run"
+    (model / "sub").mkdir(parents=True)
+    out.mkdir()
+    (model / "config.json").write_text("{}")
+    (model / "model.safetensors").write_bytes(b"\x00" * 64)
+    (model / "sub" / "tokenizer.json").write_text("{}")
+    run.keep_or_check_policy(model, out, "policy.model_path")
+    assert (out / run.POLICY_DIGEST).read_text().strip() == run.policy_digest(model)
+    run.keep_or_check_policy(model, out, "policy.model_path")  # the same policy: a resume goes on
+    (model / "model.safetensors").write_bytes(b"\x00" * 63 + b"\x01")  # one byte of the weights
+    with pytest.raises(ConfigRefused, match=r"policy.model_path: the SFT policy at .*model is not the one this run "
+                                            r"started from"):
+        run.keep_or_check_policy(model, out, "policy.model_path")
+    (model / "model.safetensors").write_bytes(b"\x00" * 64)
+    (model / "sub" / "tokenizer.json").rename(model / "tokenizer.json")  # the same bytes under another name
+    with pytest.raises(ConfigRefused):
+        run.keep_or_check_policy(model, out, "policy.cache_dir")
+    stand_in_training(monkeypatch)  # a fresh start drops the kept digest with the rest of the last run
+    run.run_training(load_config(overrides={"out_dir": str(out), "evaluate": False, "buffer.backend": "memory"}))
+    assert not (out / run.POLICY_DIGEST).exists()
+
+
 def test_a_start_that_fails_after_its_engine_closes_it(tmp_path, monkeypatch):
     """prepare_job starts the engine for a toy selection before steps that can still refuse the job
     (no hard samples, repeated ids, the backend); such a refusal left the engine open (found by
