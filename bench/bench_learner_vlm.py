@@ -220,7 +220,9 @@ def main(argv=None) -> None:
         results = side_by_side(args, model, processor, groups)
     results["parameters"] = sum(p.numel() for p in model.parameters())
     targets = [target("VLM learner (ref log-probs + update) tokens/s / bare forward+backward",
-                      results["learner_over_bare"], 0.7)]
+                      results["learner_over_bare"], 0.7),
+               target("VLM learner (ref log-probs + update) / bare forward+backward run the same way (each "
+                      "prompt and its frames once; like for like)", results["learner_over_bare_prompt_once"], 0.7)]
     path = run.finish(results, targets, args.out)
     payload = json.loads(path.read_text())
     print(report(payload))

@@ -403,6 +403,9 @@ def test_the_vlm_learner_bench_runs_and_counts_the_frames_each_side_encodes(tmp_
     assert r["trained_tokens"] == 3 * 4 and r["prompt_positions"] == 2 + 2 * (1 + 16 // 4 + 1) + 8
     assert r["prompt_once_speedup"] == pytest.approx(r["median_s"]["learner_padded"] / r["median_s"]["learner"])
     assert payload["targets"][0]["value"] == pytest.approx(r["median_s"]["bare"] / r["median_s"]["learner"])
+    like = payload["targets"][1]  # like for like: the bare pass also runs each prompt and its frames once
+    assert "like for like" in like["target"]
+    assert like["value"] == pytest.approx(r["median_s"]["bare_prompt_once"] / r["median_s"]["learner"])
     assert "patches per group pass" in capsys.readouterr().out
     doc = (tmp_path / "RESULTS.md").read_text()
     assert report.VLM_BEGIN in doc and "synthetic Qwen2-VL" in doc
