@@ -12,9 +12,9 @@ comparison is exact on doubles (equal rewards never replace).
 Connection errors and timeouts (including a Redis that is restarting or still loading its AOF)
 are retried with bounded exponential backoff; redis-py reconnects on the next attempt, so a
 server restarted within the retries' backoffs is picked up transparently (the defaults wait
-about 7 s in all; a job's buffer waits `buffer.outage_s` through `retries_for`). redis-py's own retry is switched off so that this
-one bounded policy is the only one. An `offer` whose reply was lost to a connection error may have
-been applied: each call carries a fresh token, and the script that stores an entry also marks its
+about 7 s in all; a job's buffer waits `buffer.outage_s` through `retries_for`). redis-py's own
+retry is switched off so that this one bounded policy is the only one. An `offer` whose reply
+was lost to a connection error may have been applied: each call carries a fresh token, and the script that stores an entry also marks its
 token (`qsgrpo:hq-offer:<digest of the namespace>:<token>`, expiring after `OFFER_TOKEN_TTL_S`), so
 a retry of an applied call answers True even if a higher reward has replaced the entry since. The
 tokens have their own key family and a fixed-length digest of the namespace, so that one
