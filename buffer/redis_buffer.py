@@ -9,19 +9,19 @@ happen atomically inside Redis whatever the number of concurrent writers. The re
 as `repr(float)` and the stored one read back from the JSON; both are parsed by strtod, so the
 comparison is exact on doubles (equal rewards never replace).
 
-Connection errors and timeouts (including a Redis that is restarting or still loading its AOF)
-are retried with bounded exponential backoff; redis-py reconnects on the next attempt, so a
-server restarted within the retries' backoffs is picked up transparently (the defaults wait
-about 7 s in all; a job's buffer waits `buffer.outage_s` through `retries_for`). redis-py's own
-retry is switched off so that this one bounded policy is the only one. An `offer` whose reply
-was lost to a connection error may have been applied: each call carries a fresh token, and the script that stores an entry also marks its
-token (`qsgrpo:hq-offer:<digest of the namespace>:<token>`, expiring after `OFFER_TOKEN_TTL_S`), so
-a retry of an applied call answers True even if a higher reward has replaced the entry since. The
-tokens have their own key family and a fixed-length digest of the namespace, so that one
-namespace's tokens are exactly the keys that start with its `offer_token_prefix`. (They were
-`<key>:offer:<token>`, which namespaces with a colon broke: the hash of the namespace
-`team:offer:x` started with the token prefix of `team`, and deleting that job's tokens deleted the
-other job's buffer; found by review.)
+Connection errors and timeouts (including a Redis that is restarting or still loading its AOF) are
+retried with bounded exponential backoff; redis-py reconnects on the next attempt, so a server
+restarted within the retries' backoffs is picked up transparently (the defaults wait about 7 s in
+all; a job's buffer waits `buffer.outage_s` through `retries_for`). redis-py's own retry is
+switched off so that this one bounded policy is the only one. An `offer` whose reply was lost to a
+connection error may have been applied: each call carries a fresh token, and the script that stores
+an entry also marks its token (`qsgrpo:hq-offer:<digest of the namespace>:<token>`, expiring after
+`OFFER_TOKEN_TTL_S`), so a retry of an applied call answers True even if a higher reward has
+replaced the entry since. The tokens have their own key family and a fixed-length digest of the
+namespace, so that one namespace's tokens are exactly the keys that start with its
+`offer_token_prefix`. (They were `<key>:offer:<token>`, which namespaces with a colon broke: the
+hash of the namespace `team:offer:x` started with the token prefix of `team`, and deleting that
+job's tokens deleted the other job's buffer; found by review.)
 Durability across Redis restarts comes from the server's AOF (deployment: `appendonly yes`).
 """
 from __future__ import annotations
