@@ -124,7 +124,7 @@ def latest_checkpoint(out_dir: str | Path) -> Path | None:
     if (path / "meta.json").exists():
         return path
     whole = sorted((d for d in checkpoint_dir(out_dir).glob("step_*") if (d / "meta.json").exists()),
-                   key=lambda d: int(d.name.removeprefix("step_")) if d.name[5:].isdigit() else -1)
+                   key=lambda d: int(d.name[5:]) if d.name[5:].isdigit() else -1)
     fix = f"point it at {whole[-1].name}, the newest whole one, or " if whole else ""
     raise ConfigRefused(f"cannot resume: {pointer} names {path.name}, which holds no meta.json (removed?): {fix}"
                         "start the run over without resume")

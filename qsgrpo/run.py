@@ -180,19 +180,25 @@ def policy_digest(model_dir: Path) -> str:
     return digest.hexdigest()
 
 
+def keep_or_refuse(kept: Path, now: str, refusal: str) -> None:
+    """What a run keeps at its start to check its resumes by: `now` is written to `kept` where that is
+    missing (a fresh start removed it, or the run predates it), and ConfigRefused(`refusal`) where
+    `kept` holds something else."""
+    if not kept.exists():
+        write_atomic(kept, now)
+    elif kept.read_text(encoding="utf-8") != now:
+        raise ConfigRefused(refusal)
+
+
 def keep_or_check_policy(model_dir: Path, run_dir: Path, field: str) -> None:
     """A run keeps the digest of the SFT policy it starts from (`POLICY_DIGEST`), and a resume refuses
     another: the checkpoint holds the trained policy, but the KL reference is read again from the SFT
     directory, so a toy cache rebuilt meanwhile (on another CPU it builds another policy) or another
     model under `policy.model_path` changed the reference under the resumed run without a word (found
-    by review). A run from before the digest gets one at its resume."""
-    now, kept = policy_digest(model_dir), run_dir / POLICY_DIGEST
-    if not kept.exists():
-        write_atomic(kept, now + "\n")
-    elif kept.read_text().strip() != now:
-        raise ConfigRefused(f"{field}: the SFT policy at {model_dir} is not the one this run started from (its files "
-                            "changed since; the KL reference is read from it again): restore it, or start a new run "
-                            "in another out_dir")
+    by review)."""
+    keep_or_refuse(run_dir / POLICY_DIGEST, policy_digest(model_dir) + "\n",
+                   f"{field}: the SFT policy at {model_dir} is not the one this run started from (its files changed "
+                   "since; the KL reference is read from it again): restore it, or start a new run in another out_dir")
 
 
 def hard_samples(job: JobConfig, engine, tokenizer, data_dir: Path | None, run_dir: Path | None = None) -> list[Sample]:
@@ -269,13 +275,10 @@ def keep_or_check_copy(hard_split: str, copy: Path) -> None:
     """The run keeps a copy of its own `data.hard_split` (`HARD_TRAIN`, written at its start), and a
     resume refuses a split that is no longer that copy: the config check compares the path only, so
     an edited or regenerated file changed every later mini-batch under the resumed run without a
-    word (found by review). A run from before the copy gets one at its resume."""
-    text = Path(hard_split).read_text(encoding="utf-8")
-    if not copy.exists():
-        write_atomic(copy, text)
-    elif copy.read_text(encoding="utf-8") != text:
-        raise ConfigRefused(f"data.hard_split: {hard_split} is not the file this run started from (its copy is "
-                            f"{copy}); restore it, or start a new run in another out_dir to train on the new one")
+    word (found by review)."""
+    keep_or_refuse(copy, Path(hard_split).read_text(encoding="utf-8"),
+                   f"data.hard_split: {hard_split} is not the file this run started from (its copy is {copy}); "
+                   "restore it, or start a new run in another out_dir to train on the new one")
 
 
 def read_hard_split(path: str) -> list[Sample]:
@@ -459,13 +462,13 @@ def refuse_changed_resume(job: JobConfig, saved_config: Path) -> None:
     # `--set iterations=N` gets the default instead, and is refused here rather than run shorter.
     if job.iterations < before.iterations:
         changed = sorted({*changed, "iterations"})
-    # Raised only, as the cure for a prompt that left no room (`loop.to_train_group`; found by review:
-    # the job failed at the same iteration on every resume, which refused the change); lowered, a
-    # prompt the run trained on might no longer fit.
-    # A toy policy's prompts always fit (`refuse_short_context`), and its evaluations, which a longer
-    # context changes, compare before with after: there it is refused.
-    if job.engine.max_model_len < before.engine.max_model_len or (
-            job.engine.max_model_len != before.engine.max_model_len and job.policy.model_path is None):
+    # engine.max_model_len: raised only, on a job's own model, as the cure for a prompt that left no
+    # room (`loop.to_train_group`; found by review: the job failed at the same iteration on every
+    # resume, which refused the change). Lowered, a prompt the run trained on might no longer fit; a
+    # toy policy's prompts always fit (`refuse_short_context`), and its evaluations, which a longer
+    # context changes, compare before with after.
+    now_len, was_len = job.engine.max_model_len, before.engine.max_model_len
+    if now_len < was_len or (now_len != was_len and job.policy.model_path is None):
         changed = sorted({*changed, "engine.max_model_len"})
     now, was = without_password(job.buffer.url), without_password(before.buffer.url)
     if now != was and job.buffer.backend == "redis":

@@ -64,7 +64,7 @@ class Settings(BaseModel):
 
     @field_validator("api_token", mode="before")
     @classmethod
-    def _empty_token_is_none(cls, value: object) -> object:
+    def _token_is_none_or_visible_ascii(cls, value: object) -> object:
         """None for an empty token; otherwise it must be visible ASCII. A client's header carries it
         byte for byte, which the middleware compares as bytes and FastAPI as Latin-1 text: a token
         with another character could match neither, and every request was a 401 (found by review)."""
